@@ -1,0 +1,3 @@
+from kinestream.cli import main
+
+main()

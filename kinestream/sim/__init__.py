@@ -1,0 +1,1 @@
+"""Simulator: synthetic subjects, motions and IMU streams with ground truth."""
