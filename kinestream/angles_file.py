@@ -11,6 +11,7 @@ import logging
 import math
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -121,8 +122,11 @@ def read_angle_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         )
     idx = [header.index(c) for c in TABLE_COLUMNS]
     try:
-        data = np.genfromtxt(p, delimiter=",", skip_header=1, usecols=idx, dtype=float,
-                             invalid_raise=False, ndmin=2)
+        with warnings.catch_warnings():  # a partial last row (power cut) is expected and skipped
+            warnings.simplefilter("ignore", np.exceptions.VisibleDeprecationWarning)
+            warnings.simplefilter("ignore", UserWarning)
+            data = np.genfromtxt(p, delimiter=",", skip_header=1, usecols=idx, dtype=float,
+                                 invalid_raise=False, ndmin=2)
     except ValueError as exc:
         raise AngleFileError(f"{p}: cannot parse rows ({exc})") from exc
     data = data[np.isfinite(data[:, 0])] if data.size else np.empty((0, len(TABLE_COLUMNS)))
