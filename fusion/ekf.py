@@ -1,0 +1,371 @@
+"""Per-IMU orientation filter: an error-state (multiplicative) EKF on filterpy, no magnetometer.
+
+Nominal state: orientation ``q`` (sensor → nav, unit quaternion, scalar first) and gyroscope bias ``b``
+(sensor frame, rad/s). Error state ``x = [δθ, δb]`` (6,), held in a :class:`filterpy.kalman.KalmanFilter`
+(``kf.x``, ``kf.P``, ``kf.F``, ``kf.Q``, ``kf.H``, ``kf.R``):
+
+* ``δθ`` (rad) is a nav-frame (left) rotation error, ``R_true = Exp(δθ) · R(q)``; its x/y components are
+  inclination, its z component is heading (unobservable without a magnetometer, a gauge);
+* ``δb = b_true − b`` (rad/s).
+
+Every valid sample integrates the bias-corrected gyroscope in closed form (``q ← q ⊗ exp(½ ω dt)``). Every
+``update_period_s`` of sensor time the filter
+
+1. propagates the covariance, ``F = [[I, −∫R dt], [0, I]]`` (the integral by the trapezoid rule over the
+   period), ``Q = diag(σ_g² T I, σ_b² T I)``;
+2. at rest, applies the bias pseudo-measurement ``ω_lp − b = δb`` (this is what locks the bias);
+3. applies the gravity update with the nav-frame average of the accelerometer directions over the period:
+   ``m = normalise(Σ R(q) a)``, ``m ≈ e_z + e_z × δθ`` so ``[m_x, m_y] = H x`` with ``H = [[0,−1,0,0,0,0],
+   [1,0,0,0,0,0]]``; samples with ``|‖a‖ − g|`` above ``acc_reject_m_s2`` are left out, and the noise is
+   inflated with the deviation that remains;
+4. injects ``x`` into ``q`` and ``b`` and resets ``x`` to zero.
+
+Samples flagged INVALID or SATURATED, non-finite, saturated by the configured ranges or not later than the
+previous sample are rejected (counted in :attr:`OrientationFilter.rejected`) and leave the state untouched.
+Intervals longer than ``max_dt_s`` are gaps (counted in :attr:`OrientationFilter.gaps`): they are not
+integrated, the attitude covariance grows with ``gap_rate_std_rad_s``, and a gap long enough to lose the
+inclination re-initialises it from the accelerometer (heading kept).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from kinestream.fusion.params import FusionParams
+from kinestream.records import OrientationEstimate, SampleFlag
+
+log = logging.getLogger(__name__)
+
+_REJECT_FLAGS = int(SampleFlag.INVALID | SampleFlag.SATURATED)
+_H_GRAVITY = np.array([[0.0, -1.0, 0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+_H_BIAS = np.hstack([np.zeros((3, 3)), np.eye(3)])
+_NAN_Q = np.full(4, np.nan)
+_NAN_B = np.full(3, np.nan)
+_NAN_P = np.full((6, 6), np.nan)
+
+
+def quat_mul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
+    """Hamilton product ``a ⊗ b`` of two scalar-first quaternions given as 4-tuples."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def quat_from_rotvec(vx: float, vy: float, vz: float) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) of the rotation vector ``v`` (axis · angle, rad)."""
+    n = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if n < 1e-12:
+        return (1.0, 0.5 * vx, 0.5 * vy, 0.5 * vz)
+    s = math.sin(0.5 * n) / n
+    return (math.cos(0.5 * n), s * vx, s * vy, s * vz)
+
+
+def quat_to_matrix(q: tuple[float, ...]) -> np.ndarray:
+    """Rotation matrix (3, 3) of a unit quaternion (w, x, y, z); maps sensor vectors to nav."""
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_between(ux: float, uy: float, uz: float, vx: float, vy: float, vz: float):
+    """Smallest rotation (w, x, y, z) taking the unit vector ``u`` onto the unit vector ``v``."""
+    cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    d = ux * vx + uy * vy + uz * vz
+    if d < -0.999999:  # opposite: any axis perpendicular to u
+        px, py, pz = (1.0, 0.0, 0.0) if abs(ux) < 0.9 else (0.0, 1.0, 0.0)
+        ax, ay, az = uy * pz - uz * py, uz * px - ux * pz, ux * py - uy * px
+        n = math.sqrt(ax * ax + ay * ay + az * az)
+        return (0.0, ax / n, ay / n, az / n)
+    w = 1.0 + d
+    n = math.sqrt(w * w + cx * cx + cy * cy + cz * cz)
+    return (w / n, cx / n, cy / n, cz / n)
+
+
+class OrientationFilter:
+    """Error-state EKF for one IMU: attitude error + gyroscope bias, gravity updates, rest detection.
+
+    Args:
+        params: tuning (:class:`FusionParams`); defaults when None.
+        segment: segment name copied into every :class:`OrientationEstimate` ('' when unknown).
+
+    Attributes:
+        kf: the filterpy ``KalmanFilter(dim_x=6, dim_z=2)`` holding the error state ``x`` (6, 1) and its
+            covariance ``P`` (6, 6) of [attitude error (rad, nav frame), bias error (rad/s)], and the last
+            ``F``, ``Q``, ``H``, ``R`` used.
+        rejected: number of samples rejected (invalid, saturated, non-finite, time not increasing).
+        gaps: number of intervals longer than ``params.max_dt_s`` that were not integrated.
+        at_rest: the rest detector's current decision.
+        initialized: a first valid sample has set the inclination.
+    """
+
+    def __init__(self, params: FusionParams | None = None, segment: str = "") -> None:
+        self.params = params if params is not None else FusionParams()
+        self.segment = segment
+        self.kf = KalmanFilter(dim_x=6, dim_z=2)
+        self.kf.H = _H_GRAVITY.copy()
+        self.rejected = 0
+        self.gaps = 0
+        self.reset()
+
+    # ------------------------------------------------------------------ state access
+    def reset(self) -> None:
+        """Forget the state (the counters are kept); the next valid sample initialises the filter."""
+        p = self.params
+        self.initialized = False
+        self.at_rest = False
+        self._t = math.nan
+        self._q = (1.0, 0.0, 0.0, 0.0)
+        self._b = (0.0, 0.0, 0.0)
+        self.kf.x = np.zeros((6, 1))
+        self.kf.P = np.diag(
+            [p.init_att_std_rad**2] * 2 + [p.init_heading_std_rad**2] + [p.init_bias_std_rad_s**2] * 3
+        )
+        self._lp_ready = False
+        self._lp = [0.0] * 6  # low-pass gyro (3) and accelerometer (3) of the rest detector
+        self._rest_time = 0.0
+        self._clear_period()
+
+    def set_state(self, t_s: float, q_wxyz, gyr_bias_rad_s, cov: np.ndarray | None = None) -> None:
+        """Start from a known state at time ``t_s`` (s): orientation sensor → nav (w, x, y, z), gyroscope
+        bias (rad/s, sensor frame) and optionally the 6×6 error covariance (default: initial values)."""
+        self.reset()
+        q = np.asarray(q_wxyz, dtype=float)
+        q = q / np.linalg.norm(q)
+        self._q = tuple(q.tolist())
+        self._b = tuple(np.asarray(gyr_bias_rad_s, dtype=float).tolist())
+        if cov is not None:
+            self.kf.P = np.array(cov, dtype=float)
+        self._t = float(t_s)
+        self.initialized = True
+        self._R0 = quat_to_matrix(self._q)
+
+    @property
+    def q_wxyz(self) -> np.ndarray:
+        """Current orientation sensor → nav, (4,) scalar first (NaN before initialisation)."""
+        return np.array(self._q) if self.initialized else _NAN_Q.copy()
+
+    @property
+    def gyr_bias_rad_s(self) -> np.ndarray:
+        """Current gyroscope bias estimate, sensor frame, (3,) rad/s (NaN before initialisation)."""
+        return np.array(self._b) if self.initialized else _NAN_B.copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        """Error covariance (6, 6): attitude error (rad, nav frame), bias error (rad/s)."""
+        return self.kf.P
+
+    # ------------------------------------------------------------------ public update
+    def update(self, t_s: float, acc_m_s2, gyr_rad_s, flags: int = 0) -> OrientationEstimate:
+        """Process one sample and return the estimate after it.
+
+        Args:
+            t_s: sample time, s (any monotonic clock; only differences are used).
+            acc_m_s2: specific force in the sensor frame, (3,), m/s².
+            gyr_rad_s: angular rate in the sensor frame, (3,), rad/s.
+            flags: :class:`kinestream.records.SampleFlag` bits; INVALID/SATURATED samples are rejected.
+
+        Returns:
+            :class:`OrientationEstimate` (q sensor → nav scalar first, bias rad/s, 6×6 covariance,
+            rest flag). Before the first valid sample its arrays are NaN.
+        """
+        try:
+            a0, a1, a2 = (float(v) for v in acc_m_s2)
+            w0, w1, w2 = (float(v) for v in gyr_rad_s)
+        except (TypeError, ValueError):
+            a0 = a1 = a2 = w0 = w1 = w2 = math.nan
+        try:
+            t = float(t_s)
+        except (TypeError, ValueError):
+            t = math.nan
+        self.step(t, a0, a1, a2, w0, w1, w2, int(flags))
+        if not self.initialized:
+            return OrientationEstimate(self.segment, t, _NAN_Q.copy(), _NAN_B.copy(), _NAN_P.copy(), False)
+        return OrientationEstimate(
+            self.segment, t, np.array(self._q), np.array(self._b), self.kf.P.copy(), self.at_rest
+        )
+
+    # ------------------------------------------------------------------ core (shared with run_batch)
+    def step(self, t: float, ax: float, ay: float, az: float, gx: float, gy: float, gz: float,
+             flags: int = 0) -> bool:
+        """Process one sample given as plain floats (SI units, sensor frame); the core of :meth:`update`
+        and :func:`kinestream.fusion.batch.run_batch`. Returns False when the sample was rejected."""
+        p = self.params
+        s = t + ax + ay + az + gx + gy + gz
+        if (
+            flags & _REJECT_FLAGS
+            or not math.isfinite(s)
+            or max(abs(ax), abs(ay), abs(az)) >= p.acc_saturation_m_s2
+            or max(abs(gx), abs(gy), abs(gz)) >= p.gyr_saturation_rad_s
+        ):
+            self.rejected += 1
+            return False
+        if not self.initialized:
+            self._initialize(t, ax, ay, az)
+            dt = 0.0
+        else:
+            dt = t - self._t
+            if not dt > 0.0:
+                self.rejected += 1
+                return False
+            self._t = t
+            if dt > p.max_dt_s:
+                self._gap(dt, ax, ay, az)
+            else:
+                bx, by, bz = self._b
+                wx, wy, wz = gx - bx, gy - by, gz - bz
+                n = math.sqrt(wx * wx + wy * wy + wz * wz)
+                if n > 1e-15:
+                    h = 0.5 * n * dt
+                    sn = math.sin(h) / n
+                    c = math.cos(h)
+                    qw, qx, qy, qz = self._q
+                    dx, dy, dz = sn * wx, sn * wy, sn * wz
+                    self._q = (
+                        qw * c - qx * dx - qy * dy - qz * dz,
+                        qw * dx + qx * c + qy * dz - qz * dy,
+                        qw * dy - qx * dz + qy * c + qz * dx,
+                        qw * dz + qx * dy - qy * dx + qz * c,
+                    )
+                self._T += dt
+
+        # rest detector: deviations from first-order low-pass filters, held for rest_min_s
+        lp = self._lp
+        if not self._lp_ready:
+            lp[:] = [gx, gy, gz, ax, ay, az]
+            self._lp_ready = True
+        else:
+            k = dt / (p.rest_tau_s + dt)
+            lp[0] += k * (gx - lp[0])
+            lp[1] += k * (gy - lp[1])
+            lp[2] += k * (gz - lp[2])
+            lp[3] += k * (ax - lp[3])
+            lp[4] += k * (ay - lp[4])
+            lp[5] += k * (az - lp[5])
+        dg = (gx - lp[0]) ** 2 + (gy - lp[1]) ** 2 + (gz - lp[2]) ** 2
+        da = (ax - lp[3]) ** 2 + (ay - lp[4]) ** 2 + (az - lp[5]) ** 2
+        ng = lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]
+        if dg < p.rest_gyr_dev_rad_s**2 and da < p.rest_acc_dev_m_s2**2 and ng < p.rest_gyr_max_rad_s**2:
+            self._rest_time += dt
+        else:
+            self._rest_time = 0.0
+        self.at_rest = self._rest_time >= p.rest_min_s
+
+        # gravity: accumulate the accelerometer rotated into the nav frame
+        anorm = math.sqrt(ax * ax + ay * ay + az * az)
+        dev = abs(anorm - p.gravity_m_s2)
+        if dev < p.acc_reject_m_s2:
+            qw, qx, qy, qz = self._q
+            # v = R(q) a, via t = 2 q_vec × a; v = a + w t + q_vec × t
+            tx = 2.0 * (qy * az - qz * ay)
+            ty = 2.0 * (qz * ax - qx * az)
+            tz = 2.0 * (qx * ay - qy * ax)
+            acc = self._acc
+            acc[0] += ax + qw * tx + qy * tz - qz * ty
+            acc[1] += ay + qw * ty + qz * tx - qx * tz
+            acc[2] += az + qw * tz + qx * ty - qy * tx
+            acc[3] += dev
+            self._n_acc += 1
+        if self._T >= p.update_period_s:
+            self._covariance_step()
+        return True
+
+    # ------------------------------------------------------------------ internals
+    def _clear_period(self) -> None:
+        self._T = 0.0
+        self._acc = [0.0, 0.0, 0.0, 0.0]  # Σ R a (3, m/s²) and Σ |‖a‖ − g| (m/s²)
+        self._n_acc = 0
+
+    def _initialize(self, t: float, ax: float, ay: float, az: float) -> None:
+        n = math.sqrt(ax * ax + ay * ay + az * az)
+        if n > 0.5 * self.params.gravity_m_s2:
+            self._q = quat_between(ax / n, ay / n, az / n, 0.0, 0.0, 1.0)
+        else:
+            log.warning("orientation filter %r: first accelerometer reading %.2f m/s² is far from gravity; "
+                        "starting level", self.segment, n)
+            self._q = (1.0, 0.0, 0.0, 0.0)
+        self._t = t
+        self.initialized = True
+        self._R0 = quat_to_matrix(self._q)
+        self._clear_period()
+
+    def _gap(self, dt: float, ax: float, ay: float, az: float) -> None:
+        """An interval too long to integrate: close the running period, inflate the attitude covariance
+        and, when the inclination is lost, re-level from this accelerometer sample keeping the heading."""
+        p = self.params
+        self.gaps += 1
+        log.debug("orientation filter %r: gap of %.3f s", self.segment, dt)
+        if self._T > 0.0:
+            self._covariance_step()
+        var = min((p.gap_rate_std_rad_s * dt) ** 2, math.pi**2)
+        P = self.kf.P + np.diag([var, var, var, 0.0, 0.0, 0.0])
+        n = math.sqrt(ax * ax + ay * ay + az * az)
+        if var > p.init_att_std_rad**2 and abs(n - p.gravity_m_s2) < p.acc_reject_m_s2:
+            # re-level: smallest nav-frame rotation taking the measured up direction onto e_z
+            R = quat_to_matrix(self._q)
+            up = R @ np.array([ax, ay, az]) / n
+            corr = quat_between(float(up[0]), float(up[1]), float(up[2]), 0.0, 0.0, 1.0)
+            q = quat_mul(corr, self._q)
+            qn = math.sqrt(sum(c * c for c in q))
+            self._q = tuple(c / qn for c in q)
+            P = P.copy()
+            P[0:2, :] = 0.0
+            P[:, 0:2] = 0.0
+            P[0, 0] = P[1, 1] = p.init_att_std_rad**2
+        self.kf.P = P
+        self._rest_time = 0.0
+        self._R0 = quat_to_matrix(self._q)
+        self._clear_period()
+
+    def _covariance_step(self) -> None:
+        p = self.params
+        kf = self.kf
+        T = self._T
+        R1 = quat_to_matrix(self._q)
+        F = np.eye(6)
+        F[0:3, 3:6] = -0.5 * T * (self._R0 + R1)
+        sb = p.bias_walk_rest_rad_s2 if self.at_rest else p.bias_walk_rad_s2
+        qa, qb = p.gyr_noise_rad_s**2 * T, sb * sb * T
+        kf.predict(F=F, Q=np.diag([qa, qa, qa, qb, qb, qb]))
+        if self.at_rest:
+            lp, b = self._lp, self._b
+            z = np.array([[lp[0] - b[0]], [lp[1] - b[1]], [lp[2] - b[2]]])
+            kf.update(z, R=np.eye(3) * p.rest_bias_std_rad_s**2, H=_H_BIAS)
+        if self._n_acc > 0:
+            acc = self._acc
+            inv_n = 1.0 / self._n_acc
+            mx, my, mz = acc[0] * inv_n, acc[1] * inv_n, acc[2] * inv_n
+            mn = math.sqrt(mx * mx + my * my + mz * mz)
+            if mn > 0.0:
+                g = p.gravity_m_s2
+                dev = max(acc[3] * inv_n, abs(mn - g))
+                sd = p.acc_dir_std_rest if self.at_rest else p.acc_dir_std
+                var = sd * sd + (p.acc_dev_gain * dev / g) ** 2
+                kf.R = np.eye(2) * var
+                kf.update(np.array([[mx / mn], [my / mn]]))
+        x = kf.x
+        if x.any():
+            dq = quat_from_rotvec(float(x[0, 0]), float(x[1, 0]), float(x[2, 0]))
+            q = quat_mul(dq, self._q)
+            b = self._b
+            self._b = (b[0] + float(x[3, 0]), b[1] + float(x[4, 0]), b[2] + float(x[5, 0]))
+            kf.x = np.zeros((6, 1))
+        else:
+            q = self._q
+        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        self._q = (q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn)
+        self._R0 = quat_to_matrix(self._q)
+        self._clear_period()

@@ -1,0 +1,77 @@
+"""Tuning of the per-IMU orientation filter: every parameter in one dataclass with documented defaults.
+
+Units are SI (s, rad, rad/s, m/s²). Noise densities are one-sigma values; "per update" values refer to
+one covariance/gravity step, which runs every ``update_period_s`` of sensor time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from kinestream.conventions import GRAVITY
+
+
+@dataclass(frozen=True, slots=True)
+class FusionParams:
+    """Parameters of :class:`kinestream.fusion.ekf.OrientationFilter`.
+
+    Attributes:
+        gravity_m_s2: magnitude of gravity used to judge accelerometer readings, m/s².
+        update_period_s: sensor time between covariance propagations and gravity updates, s. The
+            quaternion is integrated at every sample; the accelerometer is averaged in the nav frame
+            over this period and used once.
+        gyr_noise_rad_s: gyroscope white-noise density, rad/s/√Hz (angle random walk).
+        bias_walk_rad_s2: gyroscope bias random-walk density while moving, rad/s²/√Hz.
+        bias_walk_rest_rad_s2: bias random-walk density while at rest, rad/s²/√Hz.
+        acc_dir_std: one-sigma noise of the averaged gravity direction per update while moving
+            (dimensionless, ≈ rad). Large values make the inclination follow the gyroscope longer.
+        acc_dir_std_rest: the same while the sensor is at rest.
+        acc_dev_gain: the gravity-direction noise grows by ``acc_dev_gain · |‖a‖ − g| / g`` (added in
+            quadrature), so readings during accelerations count less.
+        acc_reject_m_s2: samples with ``|‖a‖ − g|`` above this do not enter the gravity average
+            (heel strikes, impacts), m/s².
+        rest_tau_s: time constant of the low-pass filters used by the rest detector, s.
+        rest_gyr_dev_rad_s: rest needs ``‖ω − ω_lp‖`` below this, rad/s.
+        rest_acc_dev_m_s2: rest needs ``‖a − a_lp‖`` below this, m/s².
+        rest_gyr_max_rad_s: rest needs ``‖ω_lp‖`` below this (bounds the bias the detector may see), rad/s.
+        rest_min_s: the conditions must hold this long before the sensor is declared at rest, s.
+        rest_bias_std_rad_s: one-sigma noise of the bias pseudo-measurement ``b = ω_lp`` at rest, per
+            update, rad/s.
+        init_att_std_rad: initial one-sigma inclination error after initialising from the
+            accelerometer, rad.
+        init_heading_std_rad: initial one-sigma heading error (gauge: heading starts at 0), rad.
+        init_bias_std_rad_s: initial one-sigma gyroscope bias error, rad/s.
+        max_bias_std_rad_s: cap on the bias standard deviation (the bias of a MEMS gyroscope is
+            bounded), rad/s.
+        max_dt_s: intervals longer than this are gaps: the gyroscope is not integrated across them
+            and the attitude covariance is inflated, s.
+        gap_rate_std_rad_s: assumed one-sigma rotation rate during a gap, rad/s.
+        acc_saturation_m_s2: a sample with any accelerometer axis at or above this magnitude is
+            saturated and rejected, m/s² (``inf`` disables the check).
+        gyr_saturation_rad_s: the same for the gyroscope, rad/s.
+    """
+
+    gravity_m_s2: float = GRAVITY
+    update_period_s: float = 0.02
+    gyr_noise_rad_s: float = 0.004
+    bias_walk_rad_s2: float = 2e-5
+    bias_walk_rest_rad_s2: float = 2e-5
+    acc_dir_std: float = 0.2
+    acc_dir_std_rest: float = 0.02
+    acc_dev_gain: float = 4.0
+    acc_reject_m_s2: float = 3.0
+    rest_tau_s: float = 0.5
+    rest_gyr_dev_rad_s: float = math.radians(2.0)
+    rest_acc_dev_m_s2: float = 0.5
+    rest_gyr_max_rad_s: float = math.radians(6.0)
+    rest_min_s: float = 1.0
+    rest_bias_std_rad_s: float = math.radians(0.2)
+    init_att_std_rad: float = math.radians(2.0)
+    init_heading_std_rad: float = math.radians(0.1)
+    init_bias_std_rad_s: float = math.radians(1.0)
+    max_bias_std_rad_s: float = math.radians(3.0)
+    max_dt_s: float = 0.1
+    gap_rate_std_rad_s: float = 1.0
+    acc_saturation_m_s2: float = 16.0 * 9.80665
+    gyr_saturation_rad_s: float = math.radians(2000.0)
