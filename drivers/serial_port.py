@@ -404,11 +404,13 @@ class PortReader:
                     if key.data.ser is not None:
                         self._read_port(sel, key.data)
                 self._register(sel)
-            # Final pass: whatever the kernel still buffers is delivered before closing.
-            for port in self._ports:
-                if port.ser is not None:
-                    while port.ser is not None and self._read_port(sel, port):
-                        pass
+            # Final pass: whatever the kernel still buffers is delivered before closing. (A tty
+            # read with VMIN = 0 returns b'' when empty, so only ports the selector reports
+            # readable are read, as in the main loop.)
+            for _ in range(64):
+                ready = [key.data for key, _ in sel.select(timeout=0) if key.data is not None]
+                if not any([self._read_port(sel, port) for port in ready if port.ser is not None]):
+                    break
         finally:
             for port in self._ports:
                 if port.ser is not None:

@@ -19,7 +19,7 @@ Layout (see ``deploy/example.toml``)::
     sensors = { 0 = "pelvis", 1 = "thigh_r" }   # hub sensor index -> segment
 
     [output]                       # csv / mot / capture paths, rate_hz (Hz; absent = pelvis IMU rate)
-    [zenoh]                        # raw table, validated by the Zenoh module (``zenoh_validator``)
+    [zenoh]                        # raw table, validated by kinestream.zenoh_io (``zenoh_validator``)
     [estimator]                    # window_s (s), keyframe_every (samples), calibration, state_dir
 
 Rules, each violation a one-line :class:`~kinestream.errors.ConfigError` naming the file, the key
@@ -335,14 +335,15 @@ def _parse_estimator(ctx: _Ctx, table: Any, base: Path) -> EstimatorConfig:
 
 
 def load_config(
-    path: str | Path, zenoh_validator: Callable[[dict], None] | None = None
+    path: str | Path, zenoh_validator: Callable[[dict, str], object] | None = None
 ) -> BoxConfig:
     """Read and validate a box configuration file.
 
     Args:
         path: the TOML file.
-        zenoh_validator: optional hook called with a copy of the ``[zenoh]`` table; it raises
-            :class:`ConfigError` if the table is invalid (the Zenoh module provides it).
+        zenoh_validator: optional hook called as ``zenoh_validator(table, box_id)`` with a copy of
+            the ``[zenoh]`` table; it raises :class:`ConfigError` if the table is invalid, e.g.
+            ``kinestream.zenoh_io.ZenohSettings.from_table``. Its return value is ignored.
 
     Returns:
         The :class:`BoxConfig`. Port paths are not resolved or opened.
@@ -414,7 +415,7 @@ def load_config(
     if not isinstance(zenoh, dict):
         raise ctx.error("zenoh", "expected a table", "write it as a [zenoh] table")
     if zenoh_validator is not None:
-        zenoh_validator(_deep_copy(zenoh))
+        zenoh_validator(_deep_copy(zenoh), box_id)
 
     return BoxConfig(
         box_id=box_id,
