@@ -33,8 +33,9 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
 
 def _register_all() -> None:
     from kinestream.cli import evaluate as _evaluate
+    from kinestream.cli import monitor as _monitor
 
-    for module in (_evaluate,):
+    for module in (_evaluate, _monitor):
         module.register(app)
 
 

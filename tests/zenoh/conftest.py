@@ -108,7 +108,7 @@ def fake_box():
 
 @pytest.fixture
 def sessions():
-    """Open client (``sessions.client([ep])``) or hub (``sessions.hub(settings)``) sessions, closed at teardown."""
+    """Open client (``sessions.client([ep])``) or hub (``sessions.hub(settings)``) sessions; all closed."""
     opened = []
 
     class _S:

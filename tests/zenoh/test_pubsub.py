@@ -102,8 +102,8 @@ def test_queryable_answers_state(endpoint, fake_box, sessions):
     c = sessions.client([endpoint])
     replies = _query(c, "kinestream/box1/state/**")
     base = "kinestream/box1/state/"
-    assert set(replies) == {base + n for n in
-                            ("angles", "angles/live", "health", "imu", "calibration", "config", "conventions")}
+    names = ("angles", "angles/live", "health", "imu", "calibration", "config", "conventions")
+    assert set(replies) == {base + n for n in names}
     conv = replies[base + "conventions"]
     ref = conventions_description()
     assert conv["schema"] == ref["schema"] and conv["angle_columns"] == ref["angle_columns"]
