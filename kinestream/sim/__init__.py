@@ -1,1 +1,16 @@
-"""Simulator: synthetic subjects, motions and IMU streams with ground truth."""
+"""Simulator: synthetic subjects, motions and IMU streams with ground truth.
+
+In memory: :func:`simulate` returns a :class:`SimResult` (seven IMU streams on the pelvis clock
+plus the truth: joint angles, IMU and segment orientations, joint centres, IMU->joint vectors,
+hinge axes, biases). On disk: :func:`write_recording` writes the reference-recording layout
+(``recording.kcap``, ``truth.csv``, ``meta.json``, ``truth_imu.npz``).
+"""
+
+from kinestream.sim.sensor import SensorSpec
+from kinestream.sim.simulator import PROTOCOLS, SegmentData, SimResult, SimulationError, Truth, simulate
+from kinestream.sim.subject import Mount, Subject, random_subject
+
+__all__ = [
+    "PROTOCOLS", "Mount", "SegmentData", "SensorSpec", "SimResult", "SimulationError", "Subject", "Truth",
+    "random_subject", "simulate",
+]
