@@ -392,16 +392,16 @@ def load_config(
             raise ctx.error(f"ports[{i}].path", f"{port.path} is already used by ports[{other}]",
                             "give each port its own device path")
         seen_path[port.path] = i
-        if port.name in seen_name:
-            other = seen_name[port.name]
-            raise ctx.error(f"ports[{i}].name", f"{port.name!r} is already used by ports[{other}]",
-                            "give each port its own name")
-        seen_name[port.name] = i
         for seg in port.segments:
             if seg in seen_segment:
                 raise ctx.error(f"ports[{i}]", f"segment {seg!r} is already served by {seen_segment[seg]}",
                                 "each segment has exactly one IMU; remove or rename one")
             seen_segment[seg] = f"ports[{i}] ({port.name})"
+        if port.name in seen_name:
+            other = seen_name[port.name]
+            raise ctx.error(f"ports[{i}].name", f"{port.name!r} is already used by ports[{other}]",
+                            "give each port its own name")
+        seen_name[port.name] = i
 
     if "pelvis" not in seen_segment:
         raise ctx.error("ports", "no IMU on the pelvis",

@@ -61,6 +61,8 @@ log = logging.getLogger(__name__)
 EMULATED_DEVICE_ID_BASE = 0x0380_0000
 #: A reply waits at most this many records for the current message to end.
 _MAX_ALIGN_RECORDS = 64
+#: Reading a capture for a time range stops this long after the range's end, ns.
+_READ_MARGIN_NS = 2_000_000_000
 
 
 class ReplayError(KinestreamError):
@@ -580,12 +582,17 @@ class Replayer:
         reader = CaptureReader(self.capture)
         self.manifest = reader.manifest
         per_port: dict[int, list[tuple[int, bytes]]] = {int(p["index"]): [] for p in reader.ports}
-        t_first: int | None = None
         lo_ns = int(start_s * 1e9)
         hi_ns = None if duration_s is None else lo_ns + int(duration_s * 1e9)
-        all_records = list(reader)
-        if all_records:
-            t_first = min(r.host_ns for r in all_records)
+        # Records are in read order (host_ns rises, up to a few ms of jitter between ports), so
+        # reading stops a margin after the end of the chosen range.
+        all_records = []
+        t_first: int | None = None
+        for rec in reader:
+            t_first = rec.host_ns if t_first is None else min(t_first, rec.host_ns)
+            if hi_ns is not None and rec.host_ns - t_first > hi_ns + _READ_MARGIN_NS:
+                break
+            all_records.append(rec)
         for rec in all_records:
             rel = rec.host_ns - t_first
             if rel < lo_ns or (hi_ns is not None and rel >= hi_ns):
