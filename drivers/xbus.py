@@ -69,6 +69,13 @@ SAMPLE_TIME_FINE_HZ = 10_000
 #: ClipAccX..ClipGyrZ = bits 8-13, ClippingDetected = bit 19).
 STATUS_SATURATION_MASK = 0x0000_3F00 | 0x0008_0000
 
+_INVALID = int(SampleFlag.INVALID)
+_SATURATED = int(SampleFlag.SATURATED)
+_DUPLICATE = int(SampleFlag.DUPLICATE)
+_GAP = int(SampleFlag.GAP_BEFORE)
+_JUMP = int(SampleFlag.CLOCK_JUMP)
+_NAN3 = (math.nan, math.nan, math.nan)
+
 _U16 = struct.Struct(">H")
 _U32 = struct.Struct(">I")
 _VEC32 = struct.Struct(">3f")
@@ -266,8 +273,36 @@ def _vector(data_id: int, data: bytes) -> tuple[float, float, float] | None:
     return None
 
 
+# The layout every kinestream-configured MTi streams (counter, time, float32 acc, float32 gyr,
+# optionally the status word), decoded with one struct call; anything else takes the general path.
+_COMMON = struct.Struct(">3sH3sI3s3f3s3f")
+_COMMON_STATUS = struct.Struct(">3sH3sI3s3f3s3f3sI")
+_COMMON_IDS = (b"\x10\x20\x02", b"\x10\x60\x04", b"\x40\x20\x0c", b"\x80\x20\x0c")
+_STATUS_ID = b"\xe0\x20\x04"
+
+
+def _decode_common(payload: bytes) -> MTData2 | None:
+    n = len(payload)
+    if n == _COMMON.size:
+        v = _COMMON.unpack(payload)
+        status = None
+    elif n == _COMMON_STATUS.size:
+        v = _COMMON_STATUS.unpack(payload)
+        if v[12] != _STATUS_ID:
+            return None
+        status = v[13]
+    else:
+        return None
+    if (v[0], v[2], v[4], v[8]) != _COMMON_IDS:
+        return None
+    return MTData2(v[1], v[3], v[5:8], v[9:12], status)
+
+
 def decode_mtdata2(payload: bytes) -> MTData2:
     """Split an MTData2 payload into its fields; never raises (sets ``malformed`` instead)."""
+    fast = _decode_common(payload)
+    if fast is not None:
+        return fast
     out = MTData2()
     pos = 0
     n = len(payload)
@@ -398,32 +433,31 @@ class XbusSampleDecoder:
             st.malformed += 1
             return None
         flags = self._advance(fields.packet_counter, fields.sample_time_fine)
-        acc = np.array(fields.acc_m_s2 if fields.acc_m_s2 is not None else (math.nan,) * 3)
-        gyr = np.array(fields.gyr_rad_s if fields.gyr_rad_s is not None else (math.nan,) * 3)
-        if not (np.isfinite(acc).all() and np.isfinite(gyr).all()):
-            flags |= SampleFlag.INVALID
+        a, g = fields.acc_m_s2, fields.gyr_rad_s
+        if a is None or g is None or not math.isfinite(a[0] + a[1] + a[2] + g[0] + g[1] + g[2]):
+            flags |= _INVALID
             st.invalid += 1
         if fields.status is not None and fields.status & STATUS_SATURATION_MASK:
-            flags |= SampleFlag.SATURATED
+            flags |= _SATURATED
             st.saturated += 1
         st.samples += 1
         return ImuSample(
-            segment=self.segment,
-            t_device_s=self._ticks / SAMPLE_TIME_FINE_HZ,
-            t_s=math.nan,
-            acc_m_s2=acc,
-            gyr_rad_s=gyr,
-            seq=self._seq,
-            flags=flags,
+            self.segment,
+            self._ticks / SAMPLE_TIME_FINE_HZ,
+            math.nan,
+            np.array(a if a is not None else _NAN3),
+            np.array(g if g is not None else _NAN3),
+            self._seq,
+            SampleFlag(flags) if flags else SampleFlag.NONE,
         )
 
-    def _advance(self, counter: int | None, stf: int | None) -> SampleFlag:
+    def _advance(self, counter: int | None, stf: int | None) -> int:
         """Update the unwrapped counter/time from one sample; return the timing flags."""
         st = self.stats
         last_c, last_t = self._last_counter, self._last_stf
         if last_c is None and last_t is None:
             self._last_counter, self._last_stf = counter, stf
-            return SampleFlag.NONE
+            return 0
         nominal = self._period_ticks
         dc = None if counter is None or last_c is None else (counter - last_c) & 0xFFFF
         dt = None if stf is None or last_t is None else (stf - last_t) & 0xFFFFFFFF
@@ -432,10 +466,10 @@ class XbusSampleDecoder:
         back_t = dt is not None and dt != 0 and dt >= 0x1_0000_0000 - self._stale * nominal
         if (dc == 0 and dt in (None, 0)) or (dt == 0 and dc is None):
             st.duplicates += 1
-            return SampleFlag.DUPLICATE
+            return _DUPLICATE
         if (back_c or dc is None) and (back_t or dt is None) and (back_c or back_t):
             st.duplicates += 1
-            return SampleFlag.DUPLICATE
+            return _DUPLICATE
         # Forward step in samples, from the time when available (resolves counter wraps).
         if dt is not None:
             if dt >= 0x8000_0000:
@@ -463,17 +497,17 @@ class XbusSampleDecoder:
         if steps > 1:
             st.counter_gaps += steps - 1
             st.gap_events += 1
-            return SampleFlag.GAP_BEFORE
-        return SampleFlag.NONE
+            return _GAP
+        return 0
 
-    def _jump(self, counter: int | None, stf: int | None) -> SampleFlag:
+    def _jump(self, counter: int | None, stf: int | None) -> int:
         self.stats.clock_jumps += 1
         log.warning("%s: device clock jumped (counter %s, SampleTimeFine %s); restarting unwrap",
                     self.segment, counter, stf)
         self._seq += 1
         self._ticks += round(self._period_ticks)
         self._last_counter, self._last_stf = counter, stf
-        return SampleFlag.CLOCK_JUMP
+        return _JUMP
 
     def counters(self) -> dict[str, int]:
         """Framing and sample counters in one flat dict."""
