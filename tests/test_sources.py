@@ -1,0 +1,128 @@
+"""Sources on the shared reference recordings: counts, zero errors, aligned time base."""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import pytest
+
+from kinestream.capture import CaptureReader
+from kinestream.conventions import SEGMENTS
+from kinestream.drivers.khub import cobs_decode
+from kinestream.drivers.xbus import MID_MTDATA2, XbusParser
+from kinestream.errors import RecordingError
+from kinestream.sources import CaptureSource, load_recording, open_recording
+
+ERROR_KEYS = ("dropped_bytes", "bad_checksums", "counter_gaps", "duplicates", "invalid", "clock_jumps")
+
+
+def _independent_counts(path) -> dict[str, int]:
+    """Messages per segment counted without the sample decoders (framing + CRC only)."""
+    reader = CaptureReader(path)
+    data: dict[int, bytearray] = {p["index"]: bytearray() for p in reader.ports}
+    for rec in reader:
+        data[rec.port] += rec.data
+    counts: dict[str, int] = {}
+    for p in reader.ports:
+        raw = bytes(data[p["index"]])
+        if p["protocol"] == "xbus":
+            msgs = XbusParser().feed(raw)
+            counts[p["segment"]] = sum(m.mid == MID_MTDATA2 for m in msgs)
+        else:
+            for chunk in raw.split(b"\x00"):
+                frame = cobs_decode(chunk) if chunk else None
+                crc_ok = frame and zlib.crc32(frame[:40]) == int.from_bytes(frame[40:], "little")
+                if crc_ok and len(frame) == 44:
+                    seg = p["sensors"][str(frame[2])]
+                    counts[seg] = counts.get(seg, 0) + 1
+    return counts
+
+
+@pytest.fixture(scope="module", params=["s01-home", "s02-treadmill"])
+def loaded(request, recordings_dir):
+    path = recordings_dir / request.param / "recording.kcap"
+    return path, load_recording(path)
+
+
+def test_all_segments_counts_and_no_errors(loaded):
+    path, rec = loaded
+    assert set(rec.segments) == set(SEGMENTS)
+    expected = _independent_counts(path)
+    for seg, d in rec.segments.items():
+        assert len(d) == expected[seg], seg
+        for key in ERROR_KEYS:
+            assert rec.stats[seg][key] == 0, (seg, key)
+        assert abs(d.rate_hz - 200.0) < 0.05, (seg, d.rate_hz)
+        assert d.acc_m_s2.shape == (len(d), 3) and d.gyr_rad_s.shape == (len(d), 3)
+        assert np.all(d.flags == 0)
+        assert np.all(np.diff(d.seq) == 1)
+    assert rec.meta["truncated_bytes"] == 0
+
+
+def test_pelvis_is_the_time_base(loaded):
+    _, rec = loaded
+    p = rec.segments["pelvis"]
+    assert p.t_s[0] == 0.0
+    np.testing.assert_allclose(p.t_s, p.t_device_s - p.t_device_s[0], atol=1e-12)
+    assert rec.stats["pelvis"]["clock_reference"]
+
+
+def test_aligned_times_uniform_and_overlapping(loaded):
+    _, rec = loaded
+    p = rec.segments["pelvis"]
+    for seg, d in rec.segments.items():
+        dt = np.diff(d.t_s)
+        # Uniform 200 Hz on the pelvis clock: relative drifts are ~1e-4 at most, no steps.
+        assert np.all(np.abs(dt - 0.005) < 1e-5), (seg, dt.min(), dt.max())
+        # Devices start within a fraction of a second of each other and end together.
+        assert abs(d.t_s[0] - p.t_s[0]) < 0.5 and abs(d.t_s[-1] - p.t_s[-1]) < 0.05, seg
+        assert abs(rec.stats[seg]["drift_ppm"]) < 200.0
+
+
+def _jerk_lag_ms(a, b, t0, t1):
+    """Lag (ms) maximising the correlation of |d acc| of two segments in [t0, t1)."""
+    grid = np.arange(t0, t1, 0.0005)
+
+    def jerk(d):
+        return np.interp(grid, d.t_s[1:], np.linalg.norm(np.diff(d.acc_m_s2, axis=0), axis=1))
+
+    x, y = jerk(a), jerk(b)
+    x -= x.mean()
+    y -= y.mean()
+    lags = np.arange(-30, 31)
+    cc = [np.dot(x[30:-30], np.roll(y, k)[30:-30]) for k in lags]
+    return lags[int(np.argmax(cc))] * 0.5
+
+
+def test_foot_and_shank_impacts_stay_simultaneous(recordings_dir):
+    """Heel-strike ringing reaches foot and shank of one leg together; drift errors would make the
+    lag between them grow over the recording (devices differ by up to ~100 ppm = 18 ms / 3 min)."""
+    rec = load_recording(recordings_dir / "s01-treadmill" / "recording.kcap")
+    for side in ("r", "l"):
+        foot, shank = rec.segments[f"foot_{side}"], rec.segments[f"shank_{side}"]
+        lags = [_jerk_lag_ms(foot, shank, t, t + 20.0) for t in (5.0, 50.0, 95.0)]
+        assert max(abs(v) for v in lags) <= 2.0, (side, lags)
+
+
+def test_source_stream_is_time_ordered(recordings_dir):
+    with open_recording(recordings_dir / "s02-treadmill" / "recording.kcap") as src:
+        assert isinstance(src, CaptureSource)
+        assert set(src.segments) == set(SEGMENTS)
+        t = np.array([s.t_s for s in src])
+    assert len(t) == 7 * 12000
+    assert np.all(np.diff(t) >= 0)
+
+
+def test_segment_map_renames(recordings_dir):
+    path = recordings_dir / "s02-treadmill" / "recording.kcap"
+    src = open_recording(path, segment_map={"foot_r": "foot_l", "foot_l": "foot_r"})
+    assert src.segments.index("foot_l") == SEGMENTS.index("foot_r")
+
+
+def test_unknown_suffix_and_missing(tmp_path):
+    with pytest.raises(RecordingError, match="no such file"):
+        open_recording(tmp_path / "nothing.bin")
+    (tmp_path / "x.csv").write_text("a,b\n")
+    with pytest.raises(RecordingError, match="unknown recording type"):
+        open_recording(tmp_path / "x.csv")
