@@ -3,14 +3,17 @@
 In memory: :func:`simulate` returns a :class:`SimResult` (seven IMU streams on the pelvis clock
 plus the truth: joint angles, IMU and segment orientations, joint centres, IMU->joint vectors,
 hinge axes, biases). On disk: :func:`write_recording` writes the reference-recording layout
-(``recording.kcap``, ``truth.csv``, ``meta.json``, ``truth_imu.npz``).
+(``recording.kcap``, ``truth.csv``, ``meta.json``, ``truth_imu.npz``); :func:`read_truth` reads
+the ``.npz`` back.
 """
 
+from kinestream.sim.recording import read_truth, write_recording
 from kinestream.sim.sensor import SensorSpec
 from kinestream.sim.simulator import PROTOCOLS, SegmentData, SimResult, SimulationError, Truth, simulate
 from kinestream.sim.subject import Mount, Subject, random_subject
+from kinestream.sim.wire import FaultSpec, FaultSpecError
 
 __all__ = [
-    "PROTOCOLS", "Mount", "SegmentData", "SensorSpec", "SimResult", "SimulationError", "Subject", "Truth",
-    "random_subject", "simulate",
+    "PROTOCOLS", "FaultSpec", "FaultSpecError", "Mount", "SegmentData", "SensorSpec", "SimResult",
+    "SimulationError", "Subject", "Truth", "random_subject", "read_truth", "simulate", "write_recording",
 ]

@@ -55,7 +55,8 @@ class SegmentData:
 
     Attributes:
         t_s: (M,) sampling instants on the pelvis clock, s (may start slightly before 0).
-        t_device_s: (M,) the device's own clock, s since its first sample.
+        t_device_s: (M,) the device's own clock, s since its first sample (khub: the hub clock, s
+            since the first pelvis sample).
         seq: (M,) int64 sample counter, unwrapped (the wire carries it modulo 2^16 / 2^32).
         acc_m_s2: (M, 3) specific force, sensor frame, m/s².
         gyr_rad_s: (M, 3) angular rate, sensor frame, rad/s.
@@ -288,6 +289,8 @@ def simulate(
         err = draw_errors(np.random.default_rng(_seq(seed, subject_seed, 3, i)), spec, rate_hz, noise)
         acc, gyr, b_a, b_g, clip = measure(np.random.default_rng(_seq(seed, subject_seed, 4, i)),
                                            err, spec, t, f_true, w_true)
+        if protocol == "khub":
+            t_dev = t  # a hub stamps every sensor with its one clock: the pelvis clock here
         segments[seg] = SegmentData(t, t_dev, clk.counter_origin + n.astype(np.int64), acc, gyr, clip)
         errors[seg] = err
         truth.imu_q[seg] = _quat_wxyz(rot.R)
