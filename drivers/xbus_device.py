@@ -137,7 +137,10 @@ class _Link:
         self.last_read_ns = time.monotonic_ns()
         self.skipped_data = 0
         if ser.timeout is None or ser.timeout > 0.02:
-            ser.timeout = 0.02  # short reads so step timeouts are kept
+            try:
+                ser.timeout = 0.02  # short reads so step timeouts are kept
+            except (serial.SerialException, OSError) as exc:
+                raise DeviceError(f"{port}: port failed during configuration ({exc})") from None
 
     def mark(self) -> None:
         self.raw.clear()
