@@ -754,17 +754,17 @@ class BoxPublisher:
     def _send_angles(self, stage: str, a: JointAngles, seq: int, utc: float) -> None:
         with self._state_lock:
             self._latest_angles[stage] = (a, seq, utc)
-        key = self.keys.angles_for(stage)
-        if self._publishers[key].matching_status.matching:
-            self._put(key, dumps(angles_payload(a, self.box_id, seq, utc)))
-        else:
-            self._skipped += 1
-        if self.settings.binary_angles:
+        if self.settings.binary_angles:  # first: it is the cheap, low-latency one
             pkey = self.keys.angles_for(stage, packed=True)
             if self._publishers[pkey].matching_status.matching:
                 self._put(pkey, pack_angles(a, seq, utc))
             else:
                 self._skipped += 1
+        key = self.keys.angles_for(stage)
+        if self._publishers[key].matching_status.matching:
+            self._put(key, dumps(angles_payload(a, self.box_id, seq, utc)))
+        else:
+            self._skipped += 1
 
     def _imu_doc(self, segment: str, status: dict, utc: float) -> dict:
         return {"schema": SCHEMA_IMU_STATUS, "box": self.box_id, "segment": segment, "utc": utc_iso(utc),
