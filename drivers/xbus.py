@@ -281,7 +281,8 @@ _COMMON_IDS = (b"\x10\x20\x02", b"\x10\x60\x04", b"\x40\x20\x0c", b"\x80\x20\x0c
 _STATUS_ID = b"\xe0\x20\x04"
 
 
-def _decode_common(payload: bytes) -> MTData2 | None:
+def _unpack_common(payload: bytes) -> tuple | None:
+    """(counter, sample_time_fine, acc, gyr, status or None) for the common layout, else None."""
     n = len(payload)
     if n == _COMMON.size:
         v = _COMMON.unpack(payload)
@@ -295,14 +296,14 @@ def _decode_common(payload: bytes) -> MTData2 | None:
         return None
     if (v[0], v[2], v[4], v[8]) != _COMMON_IDS:
         return None
-    return MTData2(v[1], v[3], v[5:8], v[9:12], status)
+    return v[1], v[3], v[5:8], v[9:12], status
 
 
 def decode_mtdata2(payload: bytes) -> MTData2:
     """Split an MTData2 payload into its fields; never raises (sets ``malformed`` instead)."""
-    fast = _decode_common(payload)
+    fast = _unpack_common(payload)
     if fast is not None:
-        return fast
+        return MTData2(*fast)
     out = MTData2()
     pos = 0
     n = len(payload)
@@ -425,19 +426,38 @@ class XbusSampleDecoder:
             elif msg.mid == MID_DEVICE_ID and len(msg.payload) >= 4:
                 self.device_id = _U32.unpack_from(msg.payload)[0]
             return None
-        fields = decode_mtdata2(msg.payload)
-        st.unknown_data_ids += len(fields.unknown_ids)
-        if fields.malformed:
-            st.malformed += 1
-        if fields.packet_counter is None and fields.sample_time_fine is None:
-            st.malformed += 1
-            return None
-        flags = self._advance(fields.packet_counter, fields.sample_time_fine)
-        a, g = fields.acc_m_s2, fields.gyr_rad_s
+        fast = _unpack_common(msg.payload)
+        if fast is not None:
+            counter, stf, a, g, status = fast
+        else:
+            fields = decode_mtdata2(msg.payload)
+            st.unknown_data_ids += len(fields.unknown_ids)
+            if fields.malformed:
+                st.malformed += 1
+            counter, stf = fields.packet_counter, fields.sample_time_fine
+            a, g, status = fields.acc_m_s2, fields.gyr_rad_s, fields.status
+            if counter is None and stf is None:
+                st.malformed += 1
+                return None
+        # Fast path for the ordinary next sample; everything else goes through _advance.
+        lc, lt = self._last_counter, self._last_stf
+        if (
+            lc is not None and lt is not None and counter is not None and stf is not None
+            and counter == (lc + 1) & 0xFFFF
+            and abs(((stf - lt) & 0xFFFFFFFF) - self._period_ticks) < 0.25 * self._period_ticks
+        ):
+            dt = (stf - lt) & 0xFFFFFFFF
+            self._period_ticks += 0.05 * (dt - self._period_ticks)
+            self._ticks += dt
+            self._seq += 1
+            self._last_counter, self._last_stf = counter, stf
+            flags = 0
+        else:
+            flags = self._advance(counter, stf)
         if a is None or g is None or not math.isfinite(a[0] + a[1] + a[2] + g[0] + g[1] + g[2]):
             flags |= _INVALID
             st.invalid += 1
-        if fields.status is not None and fields.status & STATUS_SATURATION_MASK:
+        if status is not None and status & STATUS_SATURATION_MASK:
             flags |= _SATURATED
             st.saturated += 1
         st.samples += 1

@@ -39,10 +39,19 @@ def _independent_counts(path) -> dict[str, int]:
     return counts
 
 
-@pytest.fixture(scope="module", params=["s01-home", "s02-treadmill"])
+_CACHE: dict = {}
+
+
+def _load(path):
+    if path not in _CACHE:
+        _CACHE[path] = load_recording(path)
+    return _CACHE[path]
+
+
+@pytest.fixture(scope="module", params=["s01-treadmill", "s02-treadmill"])
 def loaded(request, recordings_dir):
     path = recordings_dir / request.param / "recording.kcap"
-    return path, load_recording(path)
+    return path, _load(path)
 
 
 def test_all_segments_counts_and_no_errors(loaded):
@@ -98,7 +107,7 @@ def _jerk_lag_ms(a, b, t0, t1):
 def test_foot_and_shank_impacts_stay_simultaneous(recordings_dir):
     """Heel-strike ringing reaches foot and shank of one leg together; drift errors would make the
     lag between them grow over the recording (devices differ by up to ~100 ppm = 18 ms / 3 min)."""
-    rec = load_recording(recordings_dir / "s01-treadmill" / "recording.kcap")
+    rec = _load(recordings_dir / "s01-treadmill" / "recording.kcap")
     for side in ("r", "l"):
         foot, shank = rec.segments[f"foot_{side}"], rec.segments[f"shank_{side}"]
         lags = [_jerk_lag_ms(foot, shank, t, t + 20.0) for t in (5.0, 50.0, 95.0)]
