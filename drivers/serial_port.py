@@ -43,6 +43,10 @@ log = logging.getLogger(__name__)
 READ_BYTES = 65536
 BACKOFF_MIN_S = 0.5
 BACKOFF_MAX_S = 10.0
+#: On stop, keep reading until the ports have been quiet this long, s.
+FINAL_READ_S = 0.02
+#: ... but for at most this long (ports that keep streaming), s.
+FINAL_READ_MAX_S = 0.25
 
 
 class Chunk(NamedTuple):
@@ -87,6 +91,7 @@ class PortStatus:
         connects: successful opens (including the first).
         reconnects: successful opens after the first one (``connects - 1``).
         disconnects: times an open port failed and was closed.
+        failed_opens: open attempts that failed (missing device, lock held, ``on_open`` error).
         bytes: bytes delivered from this port.
         chunks: chunks delivered from this port.
         overflows: chunks dropped because the output queue was full.
@@ -102,6 +107,7 @@ class PortStatus:
     connects: int = 0
     reconnects: int = 0
     disconnects: int = 0
+    failed_opens: int = 0
     bytes: int = 0
     chunks: int = 0
     overflows: int = 0
@@ -309,7 +315,7 @@ class PortReader:
                 if text != port.status.last_error:
                     log.warning("%s (%s): cannot open: %s; retrying in %.1f s",
                                 port.spec.name, port.spec.path, text, delay)
-                self._update(port, last_error=text)
+                self._update(port, last_error=text, failed_opens=port.status.failed_opens + 1)
                 delay = min(delay * 2.0, hi)
                 continue
             port.need_connect.clear()
@@ -404,11 +410,13 @@ class PortReader:
                     if key.data.ser is not None:
                         self._read_port(sel, key.data)
                 self._register(sel)
-            # Final pass: whatever the kernel still buffers is delivered before closing. (A tty
-            # read with VMIN = 0 returns b'' when empty, so only ports the selector reports
-            # readable are read, as in the main loop.)
-            for _ in range(64):
-                ready = [key.data for key, _ in sel.select(timeout=0) if key.data is not None]
+            # Final pass: whatever the kernel still buffers (or delivers within FINAL_READ_S) is
+            # delivered before closing. (A tty read with VMIN = 0 returns b'' when empty, so only
+            # ports the selector reports readable are read, as in the main loop.)
+            sel.unregister(self._wake_r)
+            deadline = time.monotonic() + FINAL_READ_MAX_S
+            while time.monotonic() < deadline:
+                ready = [key.data for key, _ in sel.select(timeout=FINAL_READ_S) if key.data is not None]
                 if not any([self._read_port(sel, port) for port in ready if port.ser is not None]):
                     break
         finally:
