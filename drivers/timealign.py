@@ -311,7 +311,7 @@ class TimeAligner:
                        "reference": ck is self._ref_clock}
             if ck.identity:
                 d["drift_ppm"] = 0.0
-                d["offset_s"] = -self._ref_t0 if self._ref_t0 is not None else math.nan
+                d["offset_s"] = 0.0 - self._ref_t0 if self._ref_t0 is not None else math.nan
             elif ck.fit.ready and ref is not None and ref.ready and self._ref_t0 is not None:
                 d["drift_ppm"] = ((1.0 + ref.c) / (1.0 + ck.fit.c) - 1.0) * 1e6
                 d["offset_s"] = self._raw_map(ck, 0.0)

@@ -363,3 +363,51 @@ def load_recording(path: str | os.PathLike, segment_map: dict[str, str] | None =
     meta = {"manifest": src.manifest, "truncated_bytes": src.truncated_bytes} if isinstance(
         src, CaptureSource) else {}
     return Recording(segments=segments, stats=src.stats, path=Path(path), meta=meta)
+
+
+def inspect_recording(path: str | os.PathLike, segment_map: dict[str, str] | None = None) -> dict:
+    """Read a recording once and summarise it per segment (JSON-serialisable dict).
+
+    Per segment: ``samples``, ``rate_hz`` (on the output time base), ``duration_s``, ``first_s`` /
+    ``last_s`` (output time, s), the source counters (``dropped_bytes``, ``bad_checksums``,
+    ``counter_gaps``, ``duplicates`` ...) and, for captures, the clock estimate against the pelvis clock
+    (``drift_ppm``, ``offset_s`` = output time of the device's first sample).
+    """
+    src = open_recording(path, segment_map=segment_map)
+    first: dict[str, float] = {}
+    last: dict[str, float] = {}
+    count: dict[str, int] = dict.fromkeys(src.segments, 0)
+    dup = int(SampleFlag.DUPLICATE)
+    with src:
+        for s in src:
+            if s.flags and s.flags & dup:
+                continue
+            seg = s.segment
+            if seg not in first:
+                first[seg] = s.t_s
+            last[seg] = s.t_s
+            count[seg] += 1
+    stats = src.stats
+    segments = {}
+    for seg in src.segments:
+        n = count[seg]
+        t0, t1 = first.get(seg, math.nan), last.get(seg, math.nan)
+        dur = t1 - t0 if n else math.nan
+        d = {
+            "samples": n,
+            "rate_hz": (n - 1) / dur if n > 1 and dur > 0 else math.nan,
+            "duration_s": dur,
+            "first_s": t0,
+            "last_s": t1,
+        }
+        for key, value in stats.get(seg, {}).items():
+            if key != "samples":
+                d[key] = value
+        segments[seg] = d
+    out = {"path": str(path), "type": type(src).__name__, "segments": segments}
+    if isinstance(src, CaptureSource):
+        out["format"] = src.manifest.get("format")
+        out["ports"] = src.reader.ports
+        out["truncated_bytes"] = src.truncated_bytes
+        out["unknown_port_records"] = src.unknown_port_records
+    return out

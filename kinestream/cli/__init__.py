@@ -32,11 +32,12 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
 
 
 def _register_all() -> None:
+    from kinestream.cli import capture_tools as _capture_tools
     from kinestream.cli import capture_tools_live as _capture_tools_live
     from kinestream.cli import evaluate as _evaluate
     from kinestream.cli import monitor as _monitor
 
-    for module in (_evaluate, _monitor, _capture_tools_live):
+    for module in (_evaluate, _monitor, _capture_tools_live, _capture_tools):
         module.register(app)
 
 
