@@ -3,15 +3,21 @@
 Protocol: prints ``READY`` once the session is open and the state documents are set; with
 ``--wait-go`` it then waits for a ``go`` line on stdin; after publishing it prints
 ``DONE {json}`` (publish-call timings and publisher stats). With ``--hold`` it keeps running until
-stdin closes or it is killed.
+stdin closes or it is killed. :class:`FakeBox` (used by the tests) starts it and speaks this protocol.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import queue
+import signal
+import subprocess
 import sys
+import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -22,6 +28,7 @@ from kinestream.zenoh_io import BoxPublisher, ZenohSettings
 
 NAN_COLUMN = "knee_rotation_l"  #: always NaN (not estimated)
 UNOBSERVABLE_COLUMN = "hip_rotation_r"  #: observable False
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def synthetic_angles(i: int, offset: float, stage: str) -> JointAngles:
@@ -32,6 +39,57 @@ def synthetic_angles(i: int, offset: float, stage: str) -> JointAngles:
     obs[ANGLE_COLUMNS.index(UNOBSERVABLE_COLUMN)] = False
     return JointAngles(t_s=0.01 * i, angles_deg=ang, std_deg=0.1 * (np.arange(18.0) + 1), observable=obs,
                        stage=stage, calibration=CalibrationState.PROVISIONAL)
+
+
+class FakeBox:
+    """A ``fake_box.py`` subprocess with line-based handshakes over stdin/stdout."""
+
+    def __init__(self, *args: str):
+        self.proc = subprocess.Popen(
+            [sys.executable, str(Path(__file__)), *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "NO_COLOR": "1"},
+        )
+        self._lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self) -> None:
+        for line in self.proc.stdout:
+            self._lines.put(line.rstrip("\n"))
+
+    def expect(self, word: str, timeout: float = 15.0) -> str:
+        """Wait for a stdout line starting with ``word``; return the rest of it."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or self.proc.poll() is not None and self._lines.empty():
+                err = self.proc.stderr.read() if self.proc.poll() is not None else ""
+                raise AssertionError(f"fake box did not say {word} (rc={self.proc.poll()}): {err[-2000:]}")
+            try:
+                line = self._lines.get(timeout=min(left, 0.1))
+            except queue.Empty:
+                continue
+            if line.startswith(word):
+                return line[len(word):].strip()
+
+    def go(self) -> None:
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.flush()
+
+    def done(self, timeout: float = 30.0) -> dict:
+        return json.loads(self.expect("DONE", timeout))
+
+    def kill9(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(5)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.stdin.close()  # ends --hold
+                self.proc.wait(5)
+            except (OSError, subprocess.TimeoutExpired):
+                self.proc.kill()
+                self.proc.wait(5)
 
 
 def main(argv: list[str]) -> int:

@@ -5,11 +5,14 @@ from __future__ import annotations
 import io
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
-from fake_box import synthetic_angles
+import pytest
+from fake_box import FakeBox, synthetic_angles
 from rich.console import Console
 
 from kinestream.cli.monitor import MonitorState, render
@@ -21,10 +24,23 @@ def _monitor(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout, env={**os.environ, "NO_COLOR": "1", "COLUMNS": "140"})
 
 
-def test_monitor_once_shows_angles_health_sensors(endpoint, fake_box):
-    box = fake_box("--listen", endpoint, "--count", "30", "--hold")
-    box.expect("READY")
-    box.done()
+@pytest.fixture(scope="module")
+def held_box():
+    """One fake box for the monitor tests: 30 steps published, then it stays alive."""
+    d = tempfile.mkdtemp(prefix="kzm", dir="/tmp")
+    endpoint = f"unixsock-stream/{d}/z.sock"
+    box = FakeBox("--listen", endpoint, "--count", "30", "--hold")
+    try:
+        box.expect("READY")
+        box.done()
+        yield endpoint
+    finally:
+        box.stop()
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def test_monitor_once_shows_angles_health_sensors(held_box):
+    endpoint = held_box
     r = _monitor("--connect", endpoint, "--box", "box1", "--once")
     assert r.returncode == 0, r.stderr
     out = r.stdout
@@ -39,18 +55,14 @@ def test_monitor_once_shows_angles_health_sensors(endpoint, fake_box):
     assert "foot_l" in out and " NO " in out
 
 
-def test_monitor_duration_without_box_flag_finds_the_only_box(endpoint, fake_box):
-    box = fake_box("--listen", endpoint, "--count", "5", "--hold")
-    box.expect("READY")
-    r = _monitor("--connect", endpoint, "--duration", "0.6")
+def test_monitor_duration_without_box_flag_finds_the_only_box(held_box):
+    r = _monitor("--connect", held_box, "--duration", "0.6")
     assert r.returncode == 0, r.stderr
     assert "box box1" in r.stdout and "joint angles" in r.stdout
 
 
-def test_monitor_box_not_found(endpoint, fake_box):
-    box = fake_box("--listen", endpoint, "--count", "1", "--hold")
-    box.expect("READY")
-    r = _monitor("--connect", endpoint, "--box", "nosuchbox", "--once", "--timeout", "1")
+def test_monitor_box_not_found(held_box):
+    r = _monitor("--connect", held_box, "--box", "nosuchbox", "--once", "--timeout", "1")
     assert r.returncode != 0
     assert "box 'nosuchbox' not found" in r.stderr and "alive boxes: box1" in r.stderr
     assert "Traceback" not in r.stderr and r.stderr.count("\n") == 1
