@@ -14,10 +14,13 @@ Every valid sample integrates the bias-corrected gyroscope in closed form (``q �
 1. propagates the covariance, ``F = [[I, −∫R dt], [0, I]]`` (the integral by the trapezoid rule over the
    period), ``Q = diag(σ_g² T I, σ_b² T I)``;
 2. at rest, applies the bias pseudo-measurement ``ω_lp − b = δb`` (this is what locks the bias);
-3. applies the gravity update with the nav-frame average of the accelerometer directions over the period:
-   ``m = normalise(Σ R(q) a)``, ``m ≈ e_z + e_z × δθ`` so ``[m_x, m_y] = H x`` with ``H = [[0,−1,0,0,0,0],
-   [1,0,0,0,0,0]]``; samples with ``|‖a‖ − g|`` above ``acc_reject_m_s2`` are left out, and the noise is
-   inflated with the deviation that remains;
+3. applies the gravity update with the nav-frame average of the accelerometer over the period, scaled by
+   1/g but not normalised (so it stays linear in the linear acceleration, which then averages out):
+   ``m = mean(R(q) a) / g ≈ e_z + e_z × δθ``, so ``[m_x, m_y] = H x`` with ``H = [[0,−1,0,0,0,0],
+   [1,0,0,0,0,0]]``. The noise is inflated while the motion intensity (a slow low-pass, ``acc_dev_tau_s``,
+   of ``|‖a‖ − g|``) exceeds ``acc_dev_deadzone_m_s2``; samples with ``|‖a‖ − g|`` above ``acc_reject_m_s2``
+   are left out (off by default). Weights that follow each sample's deviation would bias the average of an
+   oscillating acceleration, hence the slow intensity;
 4. injects ``x`` into ``q`` and ``b`` and resets ``x`` to zero.
 
 Samples flagged INVALID or SATURATED, non-finite, saturated by the configured ranges or not later than the
@@ -137,6 +140,7 @@ class OrientationFilter:
         self._lp_ready = False
         self._lp = [0.0] * 6  # low-pass gyro (3) and accelerometer (3) of the rest detector
         self._rest_time = 0.0
+        self._intensity = 0.0  # low-pass mean |‖a‖ − g|, m/s²
         self._clear_period()
 
     def set_state(self, t_s: float, q_wxyz, gyr_bias_rad_s, cov: np.ndarray | None = None) -> None:
@@ -351,11 +355,15 @@ class OrientationFilter:
             mn = math.sqrt(mx * mx + my * my + mz * mz)
             if mn > 0.0:
                 g = p.gravity_m_s2
-                dev = max(acc[3] * inv_n, abs(mn - g))
+                # motion intensity: slow low-pass of the mean |‖a‖ − g|, so the weights do not follow
+                # the phase of an oscillating acceleration (which would bias the average)
+                k = T / (p.acc_dev_tau_s + T)
+                self._intensity += k * (acc[3] * inv_n - self._intensity)
+                dev = self._intensity - p.acc_dev_deadzone_m_s2
                 sd = p.acc_dir_std_rest if self.at_rest else p.acc_dir_std
-                var = sd * sd + (p.acc_dev_gain * dev / g) ** 2
+                var = sd * sd + (p.acc_dev_gain * dev / g) ** 2 if dev > 0.0 else sd * sd
                 kf.R = np.eye(2) * var
-                kf.update(np.array([[mx / mn], [my / mn]]))
+                kf.update(np.array([[mx / g], [my / g]]))
         x = kf.x
         if x.any():
             dq = quat_from_rotvec(float(x[0, 0]), float(x[1, 0]), float(x[2, 0]))

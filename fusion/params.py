@@ -27,10 +27,15 @@ class FusionParams:
         acc_dir_std: one-sigma noise of the averaged gravity direction per update while moving
             (dimensionless, ≈ rad). Large values make the inclination follow the gyroscope longer.
         acc_dir_std_rest: the same while the sensor is at rest.
-        acc_dev_gain: the gravity-direction noise grows by ``acc_dev_gain · |‖a‖ − g| / g`` (added in
-            quadrature), so readings during accelerations count less.
-        acc_reject_m_s2: samples with ``|‖a‖ − g|`` above this do not enter the gravity average
-            (heel strikes, impacts), m/s².
+        acc_dev_gain: while moving vigorously the gravity-direction noise grows by
+            ``acc_dev_gain · (I − acc_dev_deadzone_m_s2) / g`` (added in quadrature), where the motion
+            intensity ``I`` is a low-pass (time constant ``acc_dev_tau_s``) of ``|‖a‖ − g|``.
+        acc_dev_deadzone_m_s2: intensities up to this do not inflate the noise, m/s².
+        acc_dev_tau_s: time constant of the motion intensity, s. It is slow on purpose: ordinary
+            accelerations average out in the nav frame, and weights that follow each sample's deviation
+            would bias that average (measured on BROAD: 0.9° → 13° RMSE on fast translation).
+        acc_reject_m_s2: samples with ``|‖a‖ − g|`` above this do not enter the gravity average, m/s²
+            (``inf`` by default for the same reason; saturated samples are rejected anyway).
         rest_tau_s: time constant of the low-pass filters used by the rest detector, s.
         rest_gyr_dev_rad_s: rest needs ``‖ω − ω_lp‖`` below this, rad/s.
         rest_acc_dev_m_s2: rest needs ``‖a − a_lp‖`` below this, m/s².
@@ -42,8 +47,6 @@ class FusionParams:
             accelerometer, rad.
         init_heading_std_rad: initial one-sigma heading error (gauge: heading starts at 0), rad.
         init_bias_std_rad_s: initial one-sigma gyroscope bias error, rad/s.
-        max_bias_std_rad_s: cap on the bias standard deviation (the bias of a MEMS gyroscope is
-            bounded), rad/s.
         max_dt_s: intervals longer than this are gaps: the gyroscope is not integrated across them
             and the attitude covariance is inflated, s.
         gap_rate_std_rad_s: assumed one-sigma rotation rate during a gap, rad/s.
@@ -55,12 +58,14 @@ class FusionParams:
     gravity_m_s2: float = GRAVITY
     update_period_s: float = 0.02
     gyr_noise_rad_s: float = 0.004
-    bias_walk_rad_s2: float = 2e-5
+    bias_walk_rad_s2: float = 1e-4
     bias_walk_rest_rad_s2: float = 2e-5
-    acc_dir_std: float = 0.2
+    acc_dir_std: float = 0.3
     acc_dir_std_rest: float = 0.02
-    acc_dev_gain: float = 4.0
-    acc_reject_m_s2: float = 3.0
+    acc_dev_gain: float = 1.0
+    acc_dev_deadzone_m_s2: float = 15.0
+    acc_dev_tau_s: float = 2.0
+    acc_reject_m_s2: float = math.inf
     rest_tau_s: float = 0.5
     rest_gyr_dev_rad_s: float = math.radians(2.0)
     rest_acc_dev_m_s2: float = 0.5
@@ -70,7 +75,6 @@ class FusionParams:
     init_att_std_rad: float = math.radians(2.0)
     init_heading_std_rad: float = math.radians(0.1)
     init_bias_std_rad_s: float = math.radians(1.0)
-    max_bias_std_rad_s: float = math.radians(3.0)
     max_dt_s: float = 0.1
     gap_rate_std_rad_s: float = 1.0
     acc_saturation_m_s2: float = 16.0 * 9.80665
