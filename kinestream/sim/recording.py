@@ -172,6 +172,20 @@ def read_truth(path: str | os.PathLike) -> tuple[Truth, dict[str, np.ndarray]]:
     return tr, times
 
 
+def check_outdir(outdir: str | os.PathLike, overwrite: bool = False) -> list[str]:
+    """Raise :class:`SimulationError` unless ``outdir`` can take a recording; returns the
+    recording files already there (which ``overwrite`` allows replacing)."""
+    out = Path(outdir)
+    if out.exists() and not out.is_dir():
+        raise SimulationError(f"{out}: exists and is not a folder; choose another output folder")
+    existing = [f for f in FILES if (out / f).exists()]
+    if existing and not overwrite:
+        raise SimulationError(
+            f"{out}: already holds {', '.join(existing)}; choose a new folder or pass --overwrite"
+        )
+    return existing
+
+
 def write_recording(
     result: SimResult,
     outdir: str | os.PathLike,
@@ -204,13 +218,7 @@ def write_recording(
     if isinstance(faults, str) or faults is None:
         faults = FaultSpec.parse(faults)
     out = Path(outdir)
-    if out.exists() and not out.is_dir():
-        raise SimulationError(f"{out}: exists and is not a folder; choose another output folder")
-    existing = [f for f in FILES if (out / f).exists()]
-    if existing and not overwrite:
-        raise SimulationError(
-            f"{out}: already holds {', '.join(existing)}; choose a new folder or pass --overwrite"
-        )
+    existing = check_outdir(out, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     for f in existing:
         (out / f).unlink()
@@ -247,4 +255,4 @@ def write_recording(
     return out
 
 
-__all__ = ["FILES", "encode_ports", "read_truth", "truth_arrays", "write_recording"]
+__all__ = ["FILES", "check_outdir", "encode_ports", "read_truth", "truth_arrays", "write_recording"]
