@@ -281,6 +281,14 @@ def open_recording(path: str | os.PathLike, segment_map: dict[str, str] | None =
     suffix = p.suffix.lower()
     if suffix == ".kcap":
         return CaptureSource(p, segment_map=segment_map, **kwargs)
+    if suffix in (".h5", ".hdf5"):
+        from kinestream.drivers.importers import read_apdm_h5
+
+        return ArraySource(read_apdm_h5(p, segment_map=segment_map, **kwargs))
+    if suffix == ".txt" or p.is_dir():
+        from kinestream.drivers.importers import read_mtmanager
+
+        return ArraySource(read_mtmanager(p, segment_map=segment_map, **kwargs))
     if not p.exists():
         raise RecordingError(f"{p}: no such file or folder")
     raise RecordingError(
