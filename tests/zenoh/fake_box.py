@@ -86,7 +86,7 @@ class FakeBox:
         if self.proc.poll() is None:
             try:
                 self.proc.stdin.close()  # ends --hold
-                self.proc.wait(5)
+                self.proc.wait(1)
             except (OSError, subprocess.TimeoutExpired):
                 self.proc.kill()
                 self.proc.wait(5)

@@ -1,0 +1,46 @@
+"""The examples/ scripts against a fake box process."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def test_knee_flexion_example_prints_values_and_stops_on_ctrl_c(endpoint, fake_box):
+    box = fake_box("--listen", endpoint, "--count", "2000", "--period", "0.005")  # runs for ~10 s
+    box.expect("READY")
+    ex = subprocess.Popen([sys.executable, str(EXAMPLES / "knee_flexion.py"), endpoint],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = [ex.stdout.readline() for _ in range(3)]
+        ex.send_signal(signal.SIGINT)
+        _, err = ex.communicate(timeout=10)
+    finally:
+        if ex.poll() is None:
+            ex.kill()
+    assert ex.returncode == 0, err
+    for line in lines:
+        # live step i: knee_flexion_r = 3 + 0.01 i + 0.5, knee_flexion_l = 12 + 0.01 i + 0.5
+        assert line.startswith("box1 t=")
+        t = float(line.split("t=")[1].split()[0])
+        r = float(line.split(" R ")[1].split()[0])
+        l = float(line.split(" L ")[1].split()[0])
+        i = round(t / 0.01)
+        assert abs(r - (3.5 + 0.01 * i)) < 1e-3 and abs(l - (12.5 + 0.01 * i)) < 1e-3, line
+
+
+def test_query_state_example(endpoint, fake_box):
+    box = fake_box("--listen", endpoint, "--count", "3", "--hold")
+    box.expect("READY")
+    box.done()
+    r = subprocess.run([sys.executable, str(EXAMPLES / "query_state.py"), endpoint, "config"],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    key, _, body = r.stdout.partition(" ")
+    assert key == "kinestream/box1/state/config"
+    assert json.loads(body)["config"] == {"box_id": "box1", "offset": 0.0}
