@@ -1,0 +1,217 @@
+"""Orientation filter: convergence, bias, known rotations, rejection of bad samples, time steps and gaps."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from fusion_synth import G, heading_deg, inclination_deg, synth, to_rotation
+from scipy.spatial.transform import Rotation
+
+from kinestream.fusion import FusionParams, OrientationFilter, run_batch
+from kinestream.records import OrientationEstimate, SampleFlag
+
+FS = 200.0
+
+
+def _static(duration_s: float, R0: Rotation, bias_deg_s=(0.0, 0.0, 0.0), seed: int = 0):
+    t = np.arange(int(duration_s * FS)) / FS
+    acc, gyr, q = synth(t, lambda _t: np.zeros(3), R0, bias=np.radians(bias_deg_s), gyr_noise=0.002,
+                        acc_noise=0.02, seed=seed, substeps=1)
+    return t, acc, gyr, q
+
+
+def test_static_converges_to_gravity_within_2s_from_a_wrong_start():
+    R0 = Rotation.from_euler("xyz", [25.0, -40.0, 70.0], degrees=True)
+    t, acc, gyr, q_true = _static(4.0, R0)
+    flt = OrientationFilter()
+    # start 30° off in inclination, saying so in the covariance
+    wrong = Rotation.from_rotvec(np.radians([30.0, 0.0, 0.0])) * R0
+    flt.set_state(-1.0 / FS, wrong.as_quat(scalar_first=True), np.zeros(3),
+                  np.diag([math.radians(30.0) ** 2] * 3 + [math.radians(1.0) ** 2] * 3))
+    q = np.array([flt.update(t[i], acc[i], gyr[i]).q_wxyz for i in range(len(t))])
+    err = inclination_deg(q, q_true)
+    assert err[0] > 25.0
+    assert np.all(err[t >= 2.0] < 0.5), err[t >= 2.0].max()
+
+
+def test_static_start_from_accelerometer_is_level_at_once():
+    R0 = Rotation.from_euler("xyz", [-60.0, 10.0, 0.0], degrees=True)
+    t, acc, gyr, q_true = _static(2.0, R0)
+    r = run_batch(t, acc, gyr)
+    assert inclination_deg(r.q_wxyz, q_true).max() < 0.5
+
+
+def test_gyro_bias_of_1_deg_s_estimated_within_0_05_deg_s():
+    bias = (1.0, -0.6, 0.8)  # °/s, |b| > 1°/s
+    t, acc, gyr, q_true = _static(6.0, Rotation.from_euler("xyz", [10.0, 20.0, 30.0], degrees=True), bias)
+    r = run_batch(t, acc, gyr)
+    est = np.degrees(r.gyr_bias_rad_s)
+    late = t >= 3.0
+    assert np.all(np.abs(est[late] - np.array(bias)) < 0.05), np.abs(est[late] - bias).max(axis=0)
+    assert r.at_rest[late].all() and not r.at_rest[t < 0.5].any()
+    # with the bias locked the heading stops drifting: < 0.05° over the last 3 s
+    h = heading_deg(r.q_wxyz[late], q_true[late])
+    assert np.ptp(h) < 0.05
+    # and the reported bias uncertainty has shrunk to well below the error bound
+    assert np.sqrt(np.diag(r.cov[-1])[3:]).max() < math.radians(0.05)
+
+
+@pytest.mark.parametrize("axis", [(1.0, 2.0, 3.0), (0.0, 0.0, 1.0), (1.0, -1.0, 0.0)])
+def test_rotation_about_known_axis_reproduces_angle(axis):
+    axis = np.asarray(axis) / np.linalg.norm(axis)
+    rate = math.radians(90.0)
+    t = np.arange(int(3.0 * FS)) / FS
+    on = (t > 0.5) & (t <= 2.5)  # 2 s at 90°/s = 180°
+
+    def w(tt):
+        return axis * rate if 0.5 < tt <= 2.5 else np.zeros(3)
+
+    R0 = Rotation.from_euler("xyz", [5.0, -15.0, 0.0], degrees=True)
+    acc, gyr, q_true = synth(t, w, R0, substeps=10)
+    assert on.sum() == 400
+    r = run_batch(t, acc, gyr)
+    rel = (to_rotation(r.q_wxyz[0]).inv() * to_rotation(r.q_wxyz[-1])).as_rotvec()
+    assert abs(math.degrees(np.linalg.norm(rel)) - 180.0) < 0.5
+    assert abs(abs(float(rel @ axis)) / np.linalg.norm(rel) - 1.0) < 1e-4
+    assert inclination_deg(r.q_wxyz, q_true).max() < 0.5
+
+
+def test_nan_inf_and_saturated_samples_are_rejected_and_leave_state_untouched():
+    t = np.arange(int(4.0 * FS)) / FS
+    acc, gyr, _ = synth(t, lambda tt: np.array([0.5 * math.sin(3 * tt), 0.3, -0.2]),
+                        Rotation.identity(), gyr_noise=0.002, acc_noise=0.02, substeps=4)
+    clean = run_batch(t, acc, gyr)
+    # after some good samples, add a bad one (time between this sample and the next, or repeated)
+    bad = {
+        100: (np.array([np.nan, 0.0, 9.8]), np.zeros(3), 0, 0.4),
+        101: (np.zeros(3) + 1.0, np.array([0.0, np.inf, 0.0]), 0, 0.4),
+        200: (acc[200], gyr[200] + 5.0, 0, 0.0),  # repeated time stamp
+        300: (acc[300], gyr[300] + 3.0, int(SampleFlag.INVALID), 0.5),  # flagged, plausible numbers
+        350: (np.array([0.0, 0.0, 9.8]), np.array([0.0, 0.0, 40.0]), 0, 0.5),  # beyond 2000°/s
+        600: (np.array([0.0, 0.0, 9.8]), np.array([0.0, 0.0, 1.0]), int(SampleFlag.SATURATED), 0.5),
+        601: (np.array([0.0, 0.0, 200.0]), np.zeros(3), 0, 0.5),  # beyond 16 g
+    }
+    t_b, acc_b, gyr_b, fl_b, good = [], [], [], [], []
+    for k in range(len(t)):
+        t_b.append(t[k]), acc_b.append(acc[k]), gyr_b.append(gyr[k]), fl_b.append(0), good.append(True)
+        if k in bad:
+            a, g, f, frac = bad[k]
+            t_b.append(t[k] + frac / FS), acc_b.append(a), gyr_b.append(g), fl_b.append(f)
+            good.append(False)
+    dirty = run_batch(np.array(t_b), np.array(acc_b), np.array(gyr_b), flags=np.array(fl_b))
+    assert dirty.rejected == len(bad) and clean.rejected == 0
+    good = np.array(good)
+    np.testing.assert_array_equal(dirty.q_wxyz[good], clean.q_wxyz)
+    np.testing.assert_array_equal(dirty.gyr_bias_rad_s[good], clean.gyr_bias_rad_s)
+    np.testing.assert_array_equal(dirty.cov[good], clean.cov)
+    # a rejected sample reports the state of the sample before it
+    np.testing.assert_array_equal(dirty.q_wxyz[~good], clean.q_wxyz[sorted(bad)])
+    assert np.all(np.isfinite(dirty.q_wxyz)) and np.all(np.isfinite(dirty.cov))
+
+
+def test_streaming_rejects_malformed_input_without_raising():
+    flt = OrientationFilter(segment="shank_r")
+    est = flt.update(0.0, [1.0, 2.0], [0.0, 0.0, 0.0])  # wrong length
+    assert isinstance(est, OrientationEstimate) and est.segment == "shank_r"
+    assert np.all(np.isnan(est.q_wxyz)) and not flt.initialized
+    flt.update("abc", [0.0, 0.0, G], [0.0, 0.0, 0.0])
+    assert flt.rejected == 2
+    est = flt.update(0.01, [0.0, 0.0, G], [0.0, 0.0, 0.0])
+    assert flt.initialized and np.allclose(est.q_wxyz, [1.0, 0.0, 0.0, 0.0])
+
+
+def test_irregular_time_steps_integrate_correctly():
+    rng = np.random.default_rng(3)
+    t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.002, 0.009, 599))])
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+
+    def w(tt):
+        return axis * math.radians(120.0) * (1.0 + 0.5 * math.sin(2 * tt))
+
+    acc, gyr, q_true = synth(t, w, Rotation.from_euler("xy", [30.0, 10.0], degrees=True), substeps=10)
+    r = run_batch(t, acc, gyr)
+    assert r.gaps == 0 and r.rejected == 0
+    h = heading_deg(r.q_wxyz, q_true)
+    assert inclination_deg(r.q_wxyz, q_true).max() < 0.5
+    assert np.abs(h - h[0]).max() < 0.5
+
+
+def test_gap_is_counted_not_integrated_and_inclination_recovers():
+    # static, then a 0.6 s gap during which the sensor turned 60° about x, then static again
+    R0 = Rotation.from_euler("xyz", [5.0, 5.0, 0.0], degrees=True)
+    t1 = np.arange(int(2.0 * FS)) / FS
+    acc1, gyr1, q1 = synth(t1, lambda _t: np.zeros(3), R0, gyr_noise=0.002, acc_noise=0.02, substeps=1)
+    R1 = R0 * Rotation.from_euler("x", 60.0, degrees=True)
+    t2 = t1[-1] + 0.6 + np.arange(int(3.0 * FS)) / FS
+    acc2, gyr2, q2 = synth(t2, lambda _t: np.zeros(3), R1, gyr_noise=0.002, acc_noise=0.02, seed=1,
+                           substeps=1)
+    t = np.concatenate([t1, t2])
+    acc, gyr, q_true = (np.concatenate(p) for p in ((acc1, acc2), (gyr1, gyr2), (q1, q2)))
+    flt = OrientationFilter()
+    est = [flt.update(t[i], acc[i], gyr[i]) for i in range(len(t))]
+    assert flt.gaps == 1 and flt.rejected == 0
+    q = np.array([e.q_wxyz for e in est])
+    err = inclination_deg(q, q_true)
+    assert np.all(err[t > t2[0] + 1.0] < 1.0)
+    # the heading became uncertain: its variance grew by the gap
+    i = len(t1)
+    assert est[i].cov[2, 2] > est[i - 1].cov[2, 2] + (0.5 * 0.6) ** 2
+
+
+def test_batch_equals_streaming_exactly():
+    rng = np.random.default_rng(5)
+    t = np.arange(int(5.0 * FS)) / FS + 100.0
+    t[400:] += 0.3  # a gap
+    acc, gyr, _ = synth(t, lambda tt: np.array([math.sin(tt), 0.5 * math.cos(3 * tt), 0.2]),
+                        Rotation.from_euler("z", 40.0, degrees=True), bias=np.radians([0.5, 0.2, -0.3]),
+                        gyr_noise=0.003, acc_noise=0.05, substeps=2,
+                        acc_nav=lambda tt: np.array([2.0 * math.sin(5 * tt), 0.0, 1.0 * math.cos(4 * tt)]))
+    acc[rng.integers(0, len(t), 10)] = np.nan
+    flags = np.zeros(len(t), dtype=int)
+    flags[rng.integers(0, len(t), 10)] = int(SampleFlag.SATURATED)
+    params = FusionParams(update_period_s=0.03)
+    r = run_batch(t, acc, gyr, params=params, flags=flags)
+    flt = OrientationFilter(params)
+    est = [flt.update(t[i], acc[i], gyr[i], flags[i]) for i in range(len(t))]
+    np.testing.assert_array_equal(r.q_wxyz, np.array([e.q_wxyz for e in est]))
+    np.testing.assert_array_equal(r.gyr_bias_rad_s, np.array([e.gyr_bias_rad_s for e in est]))
+    np.testing.assert_array_equal(r.cov, np.array([e.cov for e in est]))
+    np.testing.assert_array_equal(r.at_rest, np.array([e.at_rest for e in est]))
+    assert (r.rejected, r.gaps) == (flt.rejected, flt.gaps) and r.gaps == 1 and r.rejected >= 10
+
+
+def _moving_case(seed: int = 2):
+    t = np.arange(int(40.0 * FS)) / FS
+
+    def w(tt):
+        s = 1.0 if (tt % 10.0) < 7.0 else 0.0  # 7 s moving, 3 s still
+        return s * np.array([1.5 * math.sin(1.3 * tt), 1.0 * math.sin(0.7 * tt + 1.0),
+                             0.8 * math.cos(0.9 * tt)])
+
+    def a(tt):
+        s = 1.0 if (tt % 10.0) < 7.0 else 0.0
+        return s * np.array([3.0 * math.sin(6.0 * tt), 2.0 * math.cos(5.0 * tt), 2.0 * math.sin(7.0 * tt)])
+
+    return t, *synth(t, w, Rotation.identity(), bias=np.radians([0.8, -0.5, 0.6]), acc_nav=a,
+                     gyr_noise=0.004, acc_noise=0.05, seed=seed, substeps=2)
+
+
+def test_smoothing_improves_inclination_and_keeps_heading_continuous():
+    t, acc, gyr, q_true = _moving_case()
+    fwd = run_batch(t, acc, gyr)
+    sm = run_batch(t, acc, gyr, smooth=True)
+    e_f, e_s = inclination_deg(fwd.q_wxyz, q_true), inclination_deg(sm.q_wxyz, q_true)
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    assert rms(e_s) < 0.9 * rms(e_f), (rms(e_s), rms(e_f))
+    assert rms(e_s) < 1.0
+    # heading gauge: no jumps beyond what the motion itself does between samples
+    h = heading_deg(sm.q_wxyz, q_true)
+    assert np.abs(np.diff(h)).max() < 0.05
+    assert abs(h[0]) < 0.1  # starts in the forward pass's gauge
+    # the smoothed bias knows the bias from the start (the forward pass learns it at the first rest)
+    assert np.abs(np.degrees(sm.gyr_bias_rad_s[10]) - [0.8, -0.5, 0.6]).max() < 0.15
+    assert np.abs(np.degrees(fwd.gyr_bias_rad_s[10]) - [0.8, -0.5, 0.6]).max() > 0.3
+    # covariances stay symmetric positive definite
+    assert np.all(np.linalg.eigvalsh(sm.cov[::50]) > 0)
