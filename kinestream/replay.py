@@ -61,6 +61,8 @@ log = logging.getLogger(__name__)
 EMULATED_DEVICE_ID_BASE = 0x0380_0000
 #: A reply waits at most this many records for the current message to end.
 _MAX_ALIGN_RECORDS = 64
+#: A reader that opens a fresh pty without making it raw is served anyway after this, s.
+COOKED_GRACE_S = 1.0
 #: Reading a capture for a time range stops this long after the range's end, ns.
 _READ_MARGIN_NS = 2_000_000_000
 
@@ -226,6 +228,18 @@ def _boundaries(protocol: str, datas: Sequence[bytes]) -> list[bool]:
     return out
 
 
+def _trim_to_message(protocol: str, records: list[tuple[int, bytes]]) -> list[tuple[int, bytes]]:
+    """Drop the leading records of a range that starts inside a message (``start_s`` > 0)."""
+    if not records or (protocol == "xbus" and records[0][1][:2] == b"\xfa\xff"):
+        return records
+    aligned = _boundaries(protocol, [d for _, d in records])
+    for k, ok in enumerate(aligned[:-1]):
+        if ok:
+            t0 = records[k + 1][0]
+            return [(t - t0, d) for t, d in records[k + 1:]]
+    return records
+
+
 def _pty_raw(master: int) -> bool:
     try:
         return not termios.tcgetattr(master)[3] & termios.ICANON
@@ -253,13 +267,15 @@ class _PortPlayer:
     """One port: pty, symlink, pacing, device emulation, faults."""
 
     def __init__(self, replayer: Replayer, entry: dict, records: list[tuple[int, bytes]],
-                 unplugs: list[Unplug], drops: list[Drop]) -> None:
+                 unplugs: list[Unplug], drops: list[Drop], trim: bool = False) -> None:
         self.r = replayer
         self.entry = entry
         self.index = int(entry["index"])
         self.name = _port_name(entry)
         self.protocol = entry["protocol"]
         self.link = replayer.pty_dir / self.name
+        if trim:
+            records = _trim_to_message(self.protocol, records)
         self.datas = [d for _, d in records]
         self.aligned = _boundaries(self.protocol, self.datas)
         self.pacer = Pacer([t for t, _ in records], replayer.speed, replayer.loop)
@@ -281,6 +297,7 @@ class _PortPlayer:
         self.master: int | None = None
         self.slave_path = ""
         self.fresh = True  # no reader has configured this pty yet
+        self.cooked_since: float | None = None  # a reader opened it but left it in cooked mode
         self.reader_open = False
         self.ready_at: float | None = None  # reader detected; writing allowed from this time
         self.out = bytearray()  # bytes accepted for the reader but not yet written (back-pressure)
@@ -306,6 +323,7 @@ class _PortPlayer:
         os.set_blocking(master, False)
         self.master = master
         self.fresh = True
+        self.cooked_since = None
         self.reader_open = False
         self.ready_at = None
         self.out.clear()
@@ -434,7 +452,14 @@ class _PortPlayer:
             self.mid_message = False
         elif not hup and not self.reader_open:
             if self.fresh and not _pty_raw(self.master):
-                return  # opened, but not yet configured raw (pyserial will flush right after)
+                # Opened, but not yet switched to raw (pyserial flushes right after doing so).
+                if self.cooked_since is None:
+                    self.cooked_since = now
+                if now - self.cooked_since < COOKED_GRACE_S:
+                    return
+                log.warning("%s: the reader keeps the line in cooked mode; CR, LF and control bytes "
+                            "may be altered (open it with pyserial, or use 'stty raw')", self.name)
+            self.cooked_since = None
             self.reader_open = True
             self.fresh = False
             self.ready_at = now + self.r.settle_s
@@ -546,7 +571,8 @@ class Replayer:
         speed: playback speed factor.
         loop: restart at the end.
         start_s, duration_s: play only records in ``[start_s, start_s + duration_s)`` s after the
-            capture's first record (host clock).
+            capture's first record (host clock); with ``start_s`` > 0 each port starts at its
+            first whole message.
         unplug, drop: faults, see :class:`Unplug` and :class:`Drop`.
         wakeup_timeout_s: an Xbus device whose WakeUp the host ignores streams after this, s.
         settle_s: wait after a reader opened before writing, s (pitfall (a)).
@@ -616,7 +642,7 @@ class Replayer:
             name = _port_name(entry)
             mine_u = [u for u in unplug if u.port in (name, entry["index"])]
             mine_d = [d for d in drop if d.port in (name, entry["index"])]
-            self.players.append(_PortPlayer(self, entry, rel, mine_u, mine_d))
+            self.players.append(_PortPlayer(self, entry, rel, mine_u, mine_d, trim=lo_ns > 0))
         if not self.players:
             raise RecordingError(f"{self.capture}: no records to replay in the chosen time range")
         known = {p.name for p in self.players} | {p.index for p in self.players}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import threading
@@ -12,6 +13,7 @@ import pytest
 
 from kinestream.capture import CaptureReader
 from kinestream.config import BoxConfig, PortConfig
+from kinestream.drivers.khub import KhubParser
 from kinestream.drivers.serial_port import PortReader, PortSpec
 from kinestream.drivers.xbus import MID_MTDATA2, MID_WAKEUP, XbusParser, encode_message
 from kinestream.errors import RecordingError
@@ -172,6 +174,45 @@ def test_without_configuration_the_device_streams_after_its_wakeup(recordings_di
     assert waiting["thigh_r"] == "waiting"  # nobody opened it: it never streams
 
 
+def test_a_second_recording_reconfigures_the_streaming_device(recordings_dir, tmp_path):
+    rp = Replayer(_kcap(recordings_dir, "s01-treadmill"), tmp_path / "pty", speed=2, duration_s=6.0)
+    with rp:
+        box = _box(rp, ["pelvis"])
+        first = RecorderThread(Recorder(box, tmp_path / "a.kcap"))
+        time.sleep(1.0)
+        first.finish()
+        time.sleep(0.3)  # the device keeps measuring while nobody listens
+        second = RecorderThread(Recorder(box, tmp_path / "b.kcap"))
+        _wait_done(rp, ["pelvis"], 15)
+        second.finish()
+        st = rp.status()[0]
+    original = rp.original_stream("pelvis")
+    a = _streams(tmp_path / "a.kcap")[1][0]
+    b = _streams(tmp_path / "b.kcap")[1][0]
+    assert len(a) > 54 * 200 and original.startswith(a)
+    k = original.find(b[:540])
+    assert k > len(a) and original[k:] == b
+    # GoToConfig arrived mid-stream: the device finished its message first, so the second
+    # recording is whole messages from its first byte, without any conversation bytes.
+    parser = XbusParser()
+    msgs = parser.feed(b)
+    assert parser.stats.dropped_bytes == 0 and parser.pending_bytes == 0
+    assert len(msgs) == len(b) // 54 and all(m.mid == MID_MTDATA2 for m in msgs)
+    assert st.opens == 2 and st.records_skipped > 0
+
+
+def test_a_range_that_starts_later_begins_with_a_whole_message(recordings_dir, tmp_path):
+    xb = Replayer(_kcap(recordings_dir, "s01-treadmill"), tmp_path, start_s=3.0, duration_s=0.5)
+    hub = Replayer(_kcap(recordings_dir, "s02-treadmill"), tmp_path, start_s=3.0, duration_s=0.5)
+    for name in xb.links:
+        parser = XbusParser()
+        msgs = parser.feed(xb.original_stream(name))
+        assert parser.stats.dropped_bytes == 0 and 90 <= len(msgs) <= 110, name
+    parser = KhubParser({i: f"s{i}" for i in range(7)})
+    samples = parser.feed(hub.original_stream("hub0"))
+    assert parser.stats.dropped_bytes == 0 and 650 <= len(samples) <= 750
+
+
 def test_dropped_bytes_are_missing_from_the_stream(recordings_dir, tmp_path):
     rp = Replayer(_kcap(recordings_dir, "s02-treadmill"), tmp_path / "pty", speed=5, duration_s=2.0,
                   drop=[Drop("hub0", at_s=0.5, nbytes=300)])
@@ -249,15 +290,18 @@ def test_cli_replay_into_cli_record(recordings_dir, tmp_path):
         deadline = time.monotonic() + 20
         while not (pty / "hub0").is_symlink() and time.monotonic() < deadline:
             time.sleep(0.05)
-        rec = subprocess.run([sys.executable, "-m", "kinestream", "record", str(cfg), "-o", str(out),
-                              "--duration", "2.5"], capture_output=True, text=True, timeout=60)
+        rec = subprocess.Popen([sys.executable, "-m", "kinestream", "record", str(cfg), "-o", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         p_out, p_err = player.communicate(timeout=30)
+        rec.send_signal(signal.SIGTERM)  # stops cleanly: flushes and closes the capture
+        r_out, r_err = rec.communicate(timeout=30)
     finally:
-        if player.poll() is None:
-            player.kill()
-            player.wait()
-    assert rec.returncode == 0, rec.stderr
-    assert rec.stdout.startswith(f"wrote {out}: ") and "samples" in rec.stdout
+        for proc in (player, rec):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert rec.returncode == 0, r_err
+    assert r_out.startswith(f"wrote {out}: ") and "samples" in r_out and "Traceback" not in r_err
     assert player.returncode == 0, p_err
     assert p_out.splitlines() == [f"hub0: {pty / 'hub0'}"]
     _, streams, _ = _streams(out)
