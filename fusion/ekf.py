@@ -46,9 +46,24 @@ log = logging.getLogger(__name__)
 _REJECT_FLAGS = int(SampleFlag.INVALID | SampleFlag.SATURATED)
 _H_GRAVITY = np.array([[0.0, -1.0, 0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
 _H_BIAS = np.hstack([np.zeros((3, 3)), np.eye(3)])
+_H_REST = np.vstack([_H_GRAVITY, _H_BIAS])
 _NAN_Q = np.full(4, np.nan)
 _NAN_B = np.full(3, np.nan)
 _NAN_P = np.full((6, 6), np.nan)
+_EYE2 = np.eye(2)
+_EYE3 = np.eye(3)
+_EYE6 = np.eye(6)
+_Q_ATT = np.diag([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+_Q_BIAS = np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+
+
+def _inv_small(S: np.ndarray) -> np.ndarray:
+    """Inverse for filterpy's ``KalmanFilter.inv``: closed form for 2×2 innovations, numpy otherwise."""
+    if S.shape == (2, 2):
+        a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+        det = a * d - b * c
+        return np.array([[d, -b], [-c, a]]) / det
+    return np.linalg.inv(S)
 
 
 def quat_mul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
@@ -120,6 +135,7 @@ class OrientationFilter:
         self.segment = segment
         self.kf = KalmanFilter(dim_x=6, dim_z=2)
         self.kf.H = _H_GRAVITY.copy()
+        self.kf.inv = _inv_small
         self.rejected = 0
         self.gaps = 0
         self.reset()
@@ -187,14 +203,11 @@ class OrientationFilter:
             rest flag). Before the first valid sample its arrays are NaN.
         """
         try:
-            a0, a1, a2 = (float(v) for v in acc_m_s2)
-            w0, w1, w2 = (float(v) for v in gyr_rad_s)
-        except (TypeError, ValueError):
-            a0 = a1 = a2 = w0 = w1 = w2 = math.nan
-        try:
+            a0, a1, a2 = acc_m_s2.tolist() if isinstance(acc_m_s2, np.ndarray) else map(float, acc_m_s2)
+            w0, w1, w2 = gyr_rad_s.tolist() if isinstance(gyr_rad_s, np.ndarray) else map(float, gyr_rad_s)
             t = float(t_s)
         except (TypeError, ValueError):
-            t = math.nan
+            a0 = a1 = a2 = w0 = w1 = w2 = t = math.nan
         self.step(t, a0, a1, a2, w0, w1, w2, int(flags))
         if not self.initialized:
             return OrientationEstimate(self.segment, t, _NAN_Q.copy(), _NAN_B.copy(), _NAN_P.copy(), False)
@@ -283,7 +296,7 @@ class OrientationFilter:
             acc[2] += az + qw * tz + qx * ty - qy * tx
             acc[3] += dev
             self._n_acc += 1
-        if self._T >= p.update_period_s:
+        if self._T >= p.update_period_s - 1e-9:  # tolerance: a period of k equal steps closes on step k
             self._covariance_step()
         return True
 
@@ -339,31 +352,36 @@ class OrientationFilter:
         kf = self.kf
         T = self._T
         R1 = quat_to_matrix(self._q)
-        F = np.eye(6)
-        F[0:3, 3:6] = -0.5 * T * (self._R0 + R1)
+        F = _EYE6.copy()
+        F[0:3, 3:6] = (-0.5 * T) * (self._R0 + R1)
         sb = p.bias_walk_rest_rad_s2 if self.at_rest else p.bias_walk_rad_s2
-        qa, qb = p.gyr_noise_rad_s**2 * T, sb * sb * T
-        kf.predict(F=F, Q=np.diag([qa, qa, qa, qb, qb, qb]))
-        if self.at_rest:
-            lp, b = self._lp, self._b
-            z = np.array([[lp[0] - b[0]], [lp[1] - b[1]], [lp[2] - b[2]]])
-            kf.update(z, R=np.eye(3) * p.rest_bias_std_rad_s**2, H=_H_BIAS)
+        kf.predict(F=F, Q=_Q_ATT * (p.gyr_noise_rad_s**2 * T) + _Q_BIAS * (sb * sb * T))
+        zg = None
         if self._n_acc > 0:
             acc = self._acc
             inv_n = 1.0 / self._n_acc
-            mx, my, mz = acc[0] * inv_n, acc[1] * inv_n, acc[2] * inv_n
-            mn = math.sqrt(mx * mx + my * my + mz * mz)
-            if mn > 0.0:
-                g = p.gravity_m_s2
-                # motion intensity: slow low-pass of the mean |‖a‖ − g|, so the weights do not follow
-                # the phase of an oscillating acceleration (which would bias the average)
-                k = T / (p.acc_dev_tau_s + T)
-                self._intensity += k * (acc[3] * inv_n - self._intensity)
-                dev = self._intensity - p.acc_dev_deadzone_m_s2
-                sd = p.acc_dir_std_rest if self.at_rest else p.acc_dir_std
-                var = sd * sd + (p.acc_dev_gain * dev / g) ** 2 if dev > 0.0 else sd * sd
-                kf.R = np.eye(2) * var
-                kf.update(np.array([[mx / g], [my / g]]))
+            g = p.gravity_m_s2
+            zg = (acc[0] * inv_n / g, acc[1] * inv_n / g)
+            # motion intensity: slow low-pass of the mean |‖a‖ − g|, so the weights do not follow the
+            # phase of an oscillating acceleration (which would bias the average)
+            k = T / (p.acc_dev_tau_s + T)
+            self._intensity += k * (acc[3] * inv_n - self._intensity)
+            dev = self._intensity - p.acc_dev_deadzone_m_s2
+            sd = p.acc_dir_std_rest if self.at_rest else p.acc_dir_std
+            var = sd * sd + (p.acc_dev_gain * dev / g) ** 2 if dev > 0.0 else sd * sd
+        if self.at_rest:
+            # bias pseudo-measurement ω_lp − b = δb, stacked with the gravity update when there is one
+            lp, b = self._lp, self._b
+            rb = p.rest_bias_std_rad_s**2
+            zb = [lp[0] - b[0], lp[1] - b[1], lp[2] - b[2]]
+            if zg is not None:
+                z = np.array([[zg[0]], [zg[1]], [zb[0]], [zb[1]], [zb[2]]])
+                kf.update(z, R=np.diag([var, var, rb, rb, rb]), H=_H_REST)
+            else:
+                kf.update(np.array(zb).reshape(3, 1), R=_EYE3 * rb, H=_H_BIAS)
+        elif zg is not None:
+            kf.R = _EYE2 * var
+            kf.update(np.array([[zg[0]], [zg[1]]]))
         x = kf.x
         if x.any():
             dq = quat_from_rotvec(float(x[0, 0]), float(x[1, 0]), float(x[2, 0]))
