@@ -282,6 +282,7 @@ def _walking_schedule(kind: str, duration: float, rng: np.random.Generator, t: n
     # home: bouts of walking with speed changes, ended by a turn, a pause or a sit.
     t_now, walking_from = start, start
     last_sit = -1e9
+    sit_due = duration >= 45.0  # every home run of 45 s or more sits down once
     speed_knots_t, speed_knots_v = [0.0], [1.0]
     while t_now < duration - 2.0:
         bout = rng.uniform(6.0, 14.0)
@@ -295,7 +296,8 @@ def _walking_schedule(kind: str, duration: float, rng: np.random.Generator, t: n
             t_now = t_end
             break
         r = rng.uniform()
-        if r < 0.55:
+        force_sit = sit_due and t_end > 0.35 * duration and duration - t_end >= 18.0
+        if r < 0.55 and not force_sit:
             ang = rng.choice([-1.0, 1.0]) * rng.uniform(np.pi / 2, np.pi)
             dur = rng.uniform(1.5, 2.3)
             turns.append([float(t_end), float(ang), float(dur)])
@@ -304,7 +306,7 @@ def _walking_schedule(kind: str, duration: float, rng: np.random.Generator, t: n
             t_now = t_end + dur
             continue
         walk = walk + _window(t, walking_from, t_end + ramp, ramp)
-        if r < 0.85 or t_end - last_sit < 60.0 or duration - t_end < 25.0:
+        if not force_sit and (r < 0.85 or t_end - last_sit < 60.0 or duration - t_end < 25.0):
             dur = rng.uniform(4.0, 5.5)
             pauses.append([float(t_end), float(dur)])
             if rng.uniform() < 0.5:  # turn on the spot while paused
@@ -320,6 +322,7 @@ def _walking_schedule(kind: str, duration: float, rng: np.random.Generator, t: n
             sits.append([float(t_end + ramp), float(dur - ramp)])
             sit = sit + _window(t, t_end + ramp, t_end + ramp + 2 * 1.8 + hold, 1.8)
             last_sit = t_end
+            sit_due = False
         t_now = t_end + ramp + dur
         walking_from = t_now
     walk = walk + _window(t, walking_from, max(t[-1], duration + 10.0), ramp)

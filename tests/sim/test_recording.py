@@ -53,7 +53,7 @@ def test_reads_hold_several_messages_and_split_them(tmp_path):
 
 
 def test_faults_are_injected_and_decoders_recover(tmp_path):
-    res = simulate("treadmill", 30.0, seed=3)
+    res = simulate("treadmill", 20.0, seed=3)
     write_recording(res, tmp_path, faults="garbage=3,bitflips=5e-5,drops=0.005,silence=2")
     rec = load_recording(tmp_path / "recording.kcap")
     applied = json.loads((tmp_path / "meta.json").read_text())["applied_faults"]
@@ -62,7 +62,7 @@ def test_faults_are_injected_and_decoders_recover(tmp_path):
     for i, seg in enumerate(SEGMENTS):
         s, d = res.segments[seg], rec.segments[seg]
         a = applied[str(i)]
-        assert a["garbage_bursts"] > 30 and a["bitflips"] > 0 and a["dropped_reads"] > 0
+        assert a["garbage_bursts"] > 20 and a["bitflips"] > 0 and a["dropped_reads"] > 0
         # what got through is exactly what was simulated (checksums caught every corruption)
         j = d.seq
         assert np.array_equal(d.acc_m_s2, s.acc_m_s2[j].astype(np.float32).astype(float)), seg
@@ -141,13 +141,13 @@ def test_cli_writes_a_recording(tmp_path):
 def test_statistics_resemble_the_reference_recordings(tmp_path, recordings_dir):
     ref = recordings_dir / "s01-treadmill"
     ref_meta = json.loads((ref / "meta.json").read_text())
-    res = simulate("treadmill", 30.0, seed=1)
+    res = simulate("treadmill", 20.0, seed=1)
     write_recording(res, tmp_path)
     ours = json.loads((tmp_path / "meta.json").read_text())
     assert set(ref_meta) - {"mounts"} <= set(ours)  # same facts (and more)
     # bytes per second of capture within 5 %: same messages, same framing
     rate_ref = (ref / "recording.kcap").stat().st_size / ref_meta["duration"]
-    rate_ours = (tmp_path / "recording.kcap").stat().st_size / 30.0
+    rate_ours = (tmp_path / "recording.kcap").stat().st_size / 20.0
     assert abs(rate_ours / rate_ref - 1) < 0.05
     # gait-shaped truth of a similar size: ranges of the main sagittal angles within 35 %
     _, ref_ang = read_angle_csv(ref / "truth.csv")

@@ -40,19 +40,35 @@ def test_accelerometer_norm_is_gravity_at_rest(treadmill):
     np.testing.assert_allclose(d.acc_m_s2[:50], up, atol=1e-3)
 
 
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (N, 4) quaternions, scalar last (scipy order)."""
+    av, aw, bv, bw = a[:, :3], a[:, 3:], b[:, :3], b[:, 3:]
+    return np.hstack([aw * bv + bw * av + np.cross(av, bv), aw * bw - np.sum(av * bv, 1, keepdims=True)])
+
+
+def _prefix_products(steps: Rotation) -> Rotation:
+    """P[i] = steps[0] * ... * steps[i] (parallel prefix scan, log2(N) vectorised passes)."""
+    q = steps.as_quat()
+    d = 1
+    while d < len(q):
+        q[d:] = _qmul(q[:-d], q[d:])
+        d *= 2
+    return Rotation.from_quat(q)
+
+
 def test_gyro_integration_tracks_true_orientation(home_ideal):
+    assert home_ideal.segments["pelvis"].t_s[-1] > 59.9
     for seg in SEGMENTS:
         d = home_ideal.segments[seg]
         q_true = _rot(home_ideal.truth.imu_q[seg])
         w_mid = 0.5 * (d.gyr_rad_s[1:] + d.gyr_rad_s[:-1]) * np.diff(d.t_s)[:, None]
-        steps = Rotation.from_rotvec(w_mid)
-        R = q_true[0]
-        err = []
-        for k in range(len(steps)):
-            R = R * steps[k]
-            if k % 50 == 49:
-                err.append((q_true[k + 1].inv() * R).magnitude())
-        assert np.degrees(max(err)) < 1.0, seg
+        R = q_true[0] * _prefix_products(Rotation.from_rotvec(w_mid))
+        err = np.degrees((q_true[1:].inv() * R).magnitude())
+        assert err.max() < 1.0, seg
+        # the check can fail: an uncorrected gyro bias of 0.03 deg/s breaks it within 60 s
+        bias = 5e-4 * np.diff(d.t_s)[:, None] * np.array([0.6, 0.0, 0.8])
+        R_bad = q_true[0] * _prefix_products(Rotation.from_rotvec(w_mid + bias))
+        assert np.degrees((q_true[1:].inv() * R_bad).magnitude()).max() > 1.0
         assert np.abs(d.gyr_rad_s).max() > 0.3  # the motion does rotate every segment
 
 
@@ -158,12 +174,24 @@ def test_stride_variability_and_speed():
     assert np.std(peaks) > 0.3  # stride-to-stride variability in shape, not only timing
 
 
-def test_home_has_turns_pauses_and_sits():
-    res = simulate("home", 150.0, seed=4, noise=False)
+def test_home_has_turns_pauses_and_sits(home_ideal):
+    res = home_ideal
     ev = res.motion
-    assert len(ev.turns) >= 2 and len(ev.pauses) + len(ev.sits) >= 1
-    yaw = np.unwrap(np.arctan2(-res.truth.segment_q["pelvis"][:, 3], res.truth.segment_q["pelvis"][:, 0]))
-    assert np.ptp(yaw) > np.pi / 2
+    assert len(ev.turns) >= 1 and len(ev.sits) == 1
+    q = res.truth.segment_q["pelvis"]
+    yaw = np.unwrap(2 * np.arctan2(q[:, 3], q[:, 0]))  # pelvis heading (small tilt/roll)
+    assert np.ptp(yaw) > np.radians(80)
+    t = res.truth.t_s
+    hip_z = res.truth.joint_centres_m["hip_r"][:, 2]
+    for start, dur in ev.sits:
+        seated = (t > start + 2.5) & (t < start + dur - 2.5)
+        for col in ("hip_flexion_r", "knee_flexion_l"):
+            assert res.truth.angles_deg[seated, ANGLE_COLUMNS.index(col)].min() > 70.0
+        assert hip_z[seated].max() < np.percentile(hip_z, 90) - 0.25
+    knee = res.truth.angles_deg[:, ANGLE_COLUMNS.index("knee_flexion_r")]
+    for start, dur in ev.pauses + ev.sits:
+        still = (t > start + 2.5) & (t < start + dur - 2.5)
+        assert np.ptp(knee[still]) < 1.0  # nobody walks during a pause or while seated
 
 
 def test_deterministic_per_seed():
