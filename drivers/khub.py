@@ -33,6 +33,8 @@ FRAME_FLAG_SATURATED = 0x01
 _FRAME = struct.Struct("<BBBBIQ3f3f")
 _CRC = struct.Struct("<I")
 FRAME_BYTES = _FRAME.size + _CRC.size  # 44
+#: COBS adds exactly one byte to a block shorter than 254 bytes: every encoded frame is 45 bytes.
+ENCODED_BYTES = FRAME_BYTES + 1
 #: Longest encoded frame accepted between two delimiters; longer runs are garbage.
 MAX_ENCODED = 256
 
@@ -183,13 +185,15 @@ class KhubParser:
             end = buf.find(0, pos)
             if end < 0:
                 if len(buf) - pos > MAX_ENCODED:
-                    st.dropped_bytes += len(buf) - pos
+                    # No delimiter for too long: garbage; keep only what could still end as a frame.
+                    st.dropped_bytes += len(buf) - pos - ENCODED_BYTES
                     st.bad_length += 1
-                    pos = len(buf)
+                    pos = len(buf) - ENCODED_BYTES
                 break
             chunk = bytes(buf[pos:end])
             pos = end + 1
-            if not chunk:
+            if not chunk:  # a delimiter with no frame before it
+                st.dropped_bytes += 1
                 continue
             sample = self._frame(chunk)
             if sample is not None:
@@ -197,8 +201,31 @@ class KhubParser:
         del buf[:pos]
         return out
 
+    def flush(self) -> list[ImuSample]:
+        """End of stream: the bytes after the last delimiter can no longer form a frame."""
+        st = self.stats
+        if self._buf:
+            tail = bytes(self._buf)
+            self._buf.clear()
+            if len(tail) >= ENCODED_BYTES:
+                sample = self._frame(tail)
+                return [sample] if sample is not None else []
+            st.dropped_bytes += len(tail)
+            st.bad_length += 1
+        return []
+
     def _frame(self, encoded: bytes) -> ImuSample | None:
         st = self.stats
+        if len(encoded) > ENCODED_BYTES:
+            # Garbage (or a lost delimiter) before a frame: an encoded frame is exactly 45 bytes, so
+            # try the tail before giving up on the whole run.
+            tail = encoded[-ENCODED_BYTES:]
+            frame = cobs_decode(tail)
+            if frame is not None and len(frame) == FRAME_BYTES and zlib.crc32(frame[:40]) == \
+                    _CRC.unpack_from(frame, 40)[0]:
+                st.dropped_bytes += len(encoded) - ENCODED_BYTES
+                st.bad_length += 1
+                encoded = tail
         frame = cobs_decode(encoded) if len(encoded) <= MAX_ENCODED else None
         if frame is None or len(frame) != FRAME_BYTES:
             st.bad_length += 1

@@ -193,10 +193,42 @@ class XbusParser:
 
     def feed(self, data: bytes) -> list[XbusMessage]:
         """Add bytes; return every complete valid message they finish, in stream order."""
-        st = self.stats
-        st.bytes_in += len(data)
+        self.stats.bytes_in += len(data)
+        self._buf += data
+        return self._parse(final=False)
+
+    def flush(self) -> list[XbusMessage]:
+        """End of stream: resolve what is still pending (a message can no longer be completed, so an
+        unfinished candidate is garbage) and return the messages found behind it."""
+        return self._parse(final=True)
+
+    def _complete_at(self, q: int) -> bool:
+        """A whole checksum-valid message starts at ``q`` in the buffer."""
         buf = self._buf
-        buf += data
+        n = len(buf)
+        if n - q < 5 or buf[q + 1] not in self._bids:
+            return False
+        length, head = buf[q + 3], 4
+        if length == 0xFF:
+            if n - q < 7:
+                return False
+            length, head = (buf[q + 4] << 8) | buf[q + 5], 6
+        end = q + head + length + 1
+        return length <= self._max_payload and end <= n and not sum(buf[q + 1 : end]) & 0xFF
+
+    def _stuck_on_garbage(self, pos: int) -> bool:
+        """The incomplete candidate at ``pos`` is false if a whole valid message follows inside it."""
+        buf = self._buf
+        q = buf.find(PREAMBLE, pos + 1)
+        while q >= 0:
+            if self._complete_at(q):
+                return True
+            q = buf.find(PREAMBLE, q + 1)
+        return False
+
+    def _parse(self, final: bool) -> list[XbusMessage]:
+        st = self.stats
+        buf = self._buf
         out: list[XbusMessage] = []
         pos = 0
         n = len(buf)
@@ -208,26 +240,35 @@ class XbusParser:
                 break
             st.dropped_bytes += start - pos
             pos = start
+            complete = True
+            bid = buf[pos + 1] if n - pos >= 2 else None
+            if bid is not None and bid not in self._bids:
+                st.dropped_bytes += 1
+                pos += 1
+                continue
             if n - pos < 4:
-                break
-            bid = buf[pos + 1]
-            if bid not in self._bids:
-                st.dropped_bytes += 1
-                pos += 1
-                continue
-            length = buf[pos + 3]
-            head = 4
-            if length == 0xFF:
-                if n - pos < 6:
-                    break
-                length = (buf[pos + 4] << 8) | buf[pos + 5]
-                head = 6
-            if length > self._max_payload:
-                st.dropped_bytes += 1
-                pos += 1
-                continue
-            end = pos + head + length + 1
-            if end > n:
+                complete = False
+            else:
+                length = buf[pos + 3]
+                head = 4
+                if length == 0xFF:
+                    if n - pos < 6:
+                        complete = False
+                    else:
+                        length = (buf[pos + 4] << 8) | buf[pos + 5]
+                        head = 6
+                if complete:
+                    if length > self._max_payload:
+                        st.dropped_bytes += 1
+                        pos += 1
+                        continue
+                    end = pos + head + length + 1
+                    complete = end <= n
+            if not complete:
+                if final or self._stuck_on_garbage(pos):
+                    st.dropped_bytes += 1
+                    pos += 1
+                    continue
                 break
             if sum(buf[pos + 1 : end]) & 0xFF:
                 st.bad_checksums += 1
@@ -413,6 +454,10 @@ class XbusSampleDecoder:
             if s is not None:
                 out.append(s)
         return out
+
+    def flush(self) -> list[ImuSample]:
+        """End of stream: samples of messages that were held behind an unfinished candidate."""
+        return [s for s in map(self.decode, self.parser.flush()) if s is not None]
 
     def decode(self, msg: XbusMessage) -> ImuSample | None:
         """One message -> a sample (MTData2) or None (other message ids are counted and skipped)."""

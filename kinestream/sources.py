@@ -148,6 +148,7 @@ class CaptureSource(Source):
         self._ready_pos = 0
         self._done = False
         self.unknown_port_records = 0
+        self._last_host: dict[int, int] = {}
 
     def __next__(self) -> ImuSample:
         while self._ready_pos >= len(self._ready):
@@ -169,6 +170,7 @@ class CaptureSource(Source):
                 self.unknown_port_records += 1
                 continue
             push = self.aligner.push
+            self._last_host[rec.port] = rec.host_ns
             for s in port.decoder.feed(rec.data):
                 for a in push(s, rec.host_ns, port.clock):
                     self._tie += 1
@@ -180,6 +182,11 @@ class CaptureSource(Source):
                 self._ready.append(heapq.heappop(heap)[2])
             if self._ready:
                 return
+        for index, port in self._ports.items():
+            for s in port.decoder.flush():
+                for a in self.aligner.push(s, self._last_host.get(index, 0), port.clock):
+                    self._tie += 1
+                    heapq.heappush(heap, (a.t_s, self._tie, a))
         for a in self.aligner.flush():
             self._tie += 1
             heapq.heappush(heap, (a.t_s, self._tie, a))
