@@ -330,6 +330,10 @@ class _PortPlayer:
         self.replies.clear()
         self.mid_message = False
         tmp = self.link.with_name(f".{self.link.name}.tmp")
+        if self.link.exists() and not self.link.is_symlink():
+            os.close(master)
+            self.master = None
+            raise ReplayError(f"{self.link}: exists and is not a symlink; choose an empty --pty folder")
         try:
             tmp.unlink(missing_ok=True)
             os.symlink(self.slave_path, tmp)
@@ -341,7 +345,8 @@ class _PortPlayer:
 
     def unplug(self) -> None:
         try:
-            self.link.unlink(missing_ok=True)
+            if self.link.is_symlink() and os.readlink(self.link) == self.slave_path:
+                self.link.unlink()  # only our own link, never a file that was there before
         except OSError:
             pass
         if self.master is not None:
@@ -671,6 +676,9 @@ class Replayer:
             self.pty_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ReplayError(f"{self.pty_dir}: cannot create the pty folder ({exc.strerror})") from None
+        for p in self.players:
+            if p.link.exists() and not p.link.is_symlink():
+                raise ReplayError(f"{p.link}: exists and is not a symlink; choose an empty --pty folder")
         self._started = True
         for p in self.players:
             p.thread.start()

@@ -18,7 +18,7 @@ from kinestream.drivers.serial_port import PortReader, PortSpec
 from kinestream.drivers.xbus import MID_MTDATA2, MID_WAKEUP, XbusParser, encode_message
 from kinestream.errors import RecordingError
 from kinestream.record import Recorder
-from kinestream.replay import Drop, Pacer, Replayer, Unplug, paced
+from kinestream.replay import Drop, Pacer, Replayer, ReplayError, Unplug, paced
 
 pytestmark = pytest.mark.shared
 
@@ -270,9 +270,15 @@ def test_pacing_follows_the_recorded_intervals_scaled_by_speed():
 def test_fault_for_an_unknown_port_is_refused(recordings_dir, tmp_path):
     with pytest.raises(RecordingError):
         Replayer(_kcap(recordings_dir, "s02-treadmill"), tmp_path, start_s=1e6)
-    with pytest.raises(Exception, match="fault for unknown port 'knee'"):
+    with pytest.raises(ReplayError, match="fault for unknown port 'knee'; ports are hub0"):
         Replayer(_kcap(recordings_dir, "s02-treadmill"), tmp_path, duration_s=1.0,
                  unplug=[Unplug("knee", 1.0, 1.0)])
+    (tmp_path / "hub0").write_text("not a pty")
+    rp = Replayer(_kcap(recordings_dir, "s02-treadmill"), tmp_path, duration_s=1.0)
+    with pytest.raises(ReplayError, match="hub0: exists and is not a symlink"):
+        rp.start()
+    rp.stop()
+    assert (tmp_path / "hub0").read_text() == "not a pty"
 
 
 def test_cli_replay_into_cli_record(recordings_dir, tmp_path):
