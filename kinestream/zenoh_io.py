@@ -577,8 +577,8 @@ class BoxPublisher:
         self._utc_of = utc_of
         self._own_session = session is None
         self._session: zenoh.Session | None = session
-        self._queue: collections.deque = collections.deque()
         self._cap = int(settings.queue_size)
+        self._queue: collections.deque = collections.deque(maxlen=self._cap)
         self._slots: dict[str, tuple[str, Any]] = {}
         self._slot_lock = threading.Lock()
         self._state_lock = threading.Lock()
@@ -681,8 +681,7 @@ class BoxPublisher:
             self._warn_once(f"stage:{a.stage}", "angles with unknown stage %r sent as refined", a.stage)
         self._seq[stage] += 1
         utc = time.time() if self._utc_of is None else self._utc_of(a.t_s)
-        if len(self._queue) >= self._cap:
-            self._queue.popleft()
+        if len(self._queue) >= self._cap:  # the bounded deque discards the oldest on append
             self._dropped += 1
         self._queue.append((stage, a, self._seq[stage], utc))
         self._wake.set()
