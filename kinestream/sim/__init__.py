@@ -4,10 +4,10 @@ In memory: :func:`simulate` returns a :class:`SimResult` (seven IMU streams on t
 plus the truth: joint angles, IMU and segment orientations, joint centres, IMU->joint vectors,
 hinge axes, biases). On disk: :func:`write_recording` writes the reference-recording layout
 (``recording.kcap``, ``truth.csv``, ``meta.json``, ``truth_imu.npz``); :func:`read_truth` reads
-the ``.npz`` back.
+the ``.npz`` back; :func:`to_recording` gives the samples as a :class:`kinestream.sources.Recording`.
 """
 
-from kinestream.sim.recording import read_truth, write_recording
+from kinestream.sim.recording import read_truth, to_recording, write_recording
 from kinestream.sim.sensor import SensorSpec
 from kinestream.sim.simulator import PROTOCOLS, SegmentData, SimResult, SimulationError, Truth, simulate
 from kinestream.sim.subject import Mount, Subject, random_subject
@@ -15,5 +15,6 @@ from kinestream.sim.wire import FaultSpec, FaultSpecError
 
 __all__ = [
     "PROTOCOLS", "FaultSpec", "FaultSpecError", "Mount", "SegmentData", "SensorSpec", "SimResult",
-    "SimulationError", "Subject", "Truth", "random_subject", "read_truth", "simulate", "write_recording",
+    "SimulationError", "Subject", "Truth", "random_subject", "read_truth", "simulate", "to_recording",
+    "write_recording",
 ]

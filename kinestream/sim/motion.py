@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.interpolate import CubicSpline, make_interp_spline
-from scipy.signal import butter, filtfilt
 
 from kinestream.conventions import ANGLE_COLUMNS, JOINTS, SEGMENTS, joint_slice
 from kinestream.sim.kinematics import chain, elementary, joint_motion
@@ -164,6 +163,15 @@ def _soft_min(a: np.ndarray, b: np.ndarray, k: float = 0.004) -> np.ndarray:
     return m - k * np.log(np.exp(-(a - m) / k) + np.exp(-(b - m) / k))
 
 
+def _gaussian_smooth(x: np.ndarray, sigma_s: float) -> np.ndarray:
+    """Zero-phase Gaussian low-pass of a control-grid signal (edges padded with the end values)."""
+    half = int(np.ceil(4 * sigma_s * CONTROL_RATE_HZ))
+    u = np.arange(-half, half + 1) / CONTROL_RATE_HZ
+    ker = np.exp(-0.5 * (u / sigma_s) ** 2)
+    ker /= ker.sum()
+    return np.convolve(np.pad(x, half, mode="edge"), ker, mode="valid")
+
+
 def _pelvis_height(subject: Subject, ch: np.ndarray) -> np.ndarray:
     """Pelvis-origin height that puts the lower ankle centre at the ankle height (soft minimum), m."""
     n = len(ch)
@@ -186,8 +194,7 @@ def _pelvis_height(subject: Subject, ch: np.ndarray) -> np.ndarray:
     height = subject.ankle_height_m - _soft_min(ankle_z[0], ankle_z[1], k=0.01)
     # low-pass (zero phase): a rigid-contact height has unrealistic vertical accelerations at the
     # change of support; real pelvis vertical acceleration during walking stays within ~±0.5 g.
-    b, a = butter(2, 3.0 / (CONTROL_RATE_HZ / 2))
-    return filtfilt(b, a, height, padtype="even", padlen=min(len(height) - 1, int(CONTROL_RATE_HZ)))
+    return _gaussian_smooth(height, sigma_s=0.045)  # -3 dB near 3 Hz
 
 
 def _heel_strikes(t: np.ndarray, phase: np.ndarray, walk: np.ndarray) -> np.ndarray:

@@ -28,6 +28,7 @@ from kinestream.angles_file import write_angle_csv
 from kinestream.capture import CaptureWriter
 from kinestream.conventions import SEGMENTS
 from kinestream.drivers import xbus
+from kinestream.records import SampleFlag
 from kinestream.sim.simulator import SimResult, SimulationError, Truth, _seq
 from kinestream.sim.wire import (
     EMIT_DELAY_S,
@@ -172,6 +173,30 @@ def read_truth(path: str | os.PathLike) -> tuple[Truth, dict[str, np.ndarray]]:
     return tr, times
 
 
+def to_recording(result: SimResult):
+    """The simulated samples as a :class:`kinestream.sources.Recording`, without a capture file.
+
+    Values are float64 (not rounded to float32 as on the wire), ``t_s`` is the true pelvis-clock time
+    (perfect clock alignment), ``seq`` and ``t_device_s`` count from each device's first sample as
+    the drivers do (khub: hub clock from the first pelvis sample), ``flags`` carries SATURATED.
+    Wrap it in :class:`kinestream.sources.ArraySource` to iterate merged samples.
+    """
+    from kinestream.sources import Recording
+    from kinestream.sources import SegmentData as SourceSegment
+
+    segments = {}
+    for seg in SEGMENTS:
+        d = result.segments[seg]
+        origin = d.t_device_s[0] if result.protocol == "xbus" else 0.0
+        flags = np.where(d.clip != 0, int(SampleFlag.SATURATED), 0).astype(np.int64)
+        segments[seg] = SourceSegment(
+            t_s=d.t_s.copy(), acc_m_s2=d.acc_m_s2.copy(), gyr_rad_s=d.gyr_rad_s.copy(), flags=flags,
+            seq=d.seq - d.seq[0], t_device_s=d.t_device_s - origin,
+        )
+    stats = {seg: {"samples": len(segments[seg].t_s), "simulated": True} for seg in SEGMENTS}
+    return Recording(segments=segments, stats=stats, path=None, meta={"simulated": result.meta()})
+
+
 def check_outdir(outdir: str | os.PathLike, overwrite: bool = False) -> list[str]:
     """Raise :class:`SimulationError` unless ``outdir`` can take a recording; returns the
     recording files already there (which ``overwrite`` allows replacing)."""
@@ -255,4 +280,6 @@ def write_recording(
     return out
 
 
-__all__ = ["FILES", "check_outdir", "encode_ports", "read_truth", "truth_arrays", "write_recording"]
+__all__ = [
+    "FILES", "check_outdir", "encode_ports", "read_truth", "to_recording", "truth_arrays", "write_recording",
+]

@@ -11,7 +11,17 @@ from typer.testing import CliRunner
 from kinestream.angles_file import read_angle_csv
 from kinestream.capture import CaptureReader
 from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
-from kinestream.sim import FaultSpec, FaultSpecError, SimulationError, read_truth, simulate, write_recording
+from kinestream.records import SampleFlag
+from kinestream.sim import (
+    FaultSpec,
+    FaultSpecError,
+    SensorSpec,
+    SimulationError,
+    read_truth,
+    simulate,
+    to_recording,
+    write_recording,
+)
 from kinestream.sim.recording import FILES
 from kinestream.sources import load_recording
 
@@ -157,3 +167,23 @@ def test_statistics_resemble_the_reference_recordings(tmp_path, recordings_dir):
         r_ref = np.ptp(ref_ang[:, k])
         r_ours = np.ptp(res.truth.angles_deg[walk, k])
         assert abs(r_ours / r_ref - 1) < 0.35, (col, r_ours, r_ref)
+
+
+def test_saturation_is_flagged_on_the_wire_at_400_hz(tmp_path):
+    res = simulate("treadmill", 5.0, seed=4, rate_hz=400.0, spec=SensorSpec(gyr_range=2.0, acc_range=30.0))
+    clipped = {seg: res.segments[seg].clip != 0 for seg in SEGMENTS}
+    assert clipped["shank_r"].any() and not clipped["pelvis"].any()
+    assert np.abs(res.segments["shank_r"].gyr_rad_s).max() <= 2.0
+    for proto, path in (("xbus", tmp_path / "x"), ("khub", tmp_path / "k")):
+        r = res if proto == "xbus" else simulate("treadmill", 5.0, seed=4, rate_hz=400.0, protocol="khub",
+                                                 spec=SensorSpec(gyr_range=2.0, acc_range=30.0))
+        write_recording(r, path)
+        rec = load_recording(path / "recording.kcap")
+        for seg in SEGMENTS:
+            sat = (rec.segments[seg].flags & int(SampleFlag.SATURATED)) != 0
+            assert np.array_equal(sat, r.segments[seg].clip != 0), (proto, seg)
+            assert rec.stats[seg]["saturated"] == int(sat.sum())
+    mem = to_recording(res)
+    for seg in SEGMENTS:
+        assert np.array_equal(mem.segments[seg].flags != 0, clipped[seg])
+        assert np.array_equal(mem.segments[seg].acc_m_s2, res.segments[seg].acc_m_s2)
