@@ -128,7 +128,7 @@ class ClockFit:
 
 class _Clock:
     __slots__ = ("name", "fit", "pending", "corr", "last_tau", "last_t", "seg_last_t", "identity", "samples",
-                 "jumps")
+                 "jumps", "alpha", "beta", "mappable")
 
     def __init__(self, name: str, params: AlignParams) -> None:
         self.name = name
@@ -141,6 +141,10 @@ class _Clock:
         self.identity = False  # True for the reference clock while it has not jumped
         self.samples = 0
         self.jumps = 0
+        # Current mapping t_s = alpha + beta * t_device_s (before the continuity correction).
+        self.alpha = math.nan
+        self.beta = 1.0
+        self.mappable = False
 
 
 class TimeAligner:
@@ -190,7 +194,7 @@ class TimeAligner:
         out: list[ImuSample] = []
         if changed:
             self._after_refit(ck, out)
-        if self._can_map(ck):
+        if ck.mappable:
             if ck.pending:
                 out.extend(self._map(ck, s) for s in ck.pending)
                 ck.pending.clear()
@@ -214,7 +218,9 @@ class TimeAligner:
                     continue
                 ck.fit.a, ck.fit.c = best[1], 0.0
                 ck.fit.blocks.append(best)
-            if self._can_map(ck) or self._force_reference():
+            self._force_reference()
+            self._refresh()
+            if ck.mappable:
                 out.extend(self._map(ck, s) for s in ck.pending)
                 ck.pending.clear()
         return out
@@ -228,6 +234,7 @@ class TimeAligner:
         if ref is not None and not ref.fit.ready and ref.fit._best is not None:
             ref.fit.a, ref.fit.c = ref.fit._best[1], 0.0
             ref.fit.blocks.append(ref.fit._best)
+        self._refresh()
         return self._ref_ready()
 
     def _set_reference(self, ck: _Clock, t0: float) -> None:
@@ -235,6 +242,7 @@ class TimeAligner:
         self._ref_t0 = t0
         ck.identity = True
         log.debug("time reference: clock %r, t0 = %.6f s device time", ck.name, t0)
+        self._refresh()
 
     def _clock_jump(self, ck: _Clock) -> None:
         ck.jumps += 1
@@ -245,6 +253,8 @@ class TimeAligner:
         log.info("clock %r jumped: restarting its time fit", ck.name)
         ck.fit.reset()
         ck.last_tau = None
+        ck.corr = 0.0  # a real outage: no continuity to keep
+        self._refresh()
 
     def _ref_fit(self) -> ClockFit | None:
         if self._M is not None:
@@ -255,23 +265,38 @@ class TimeAligner:
         m = self._ref_fit()
         return m is not None and m.ready and self._ref_t0 is not None
 
+    def _refresh(self) -> None:
+        """Recompute every clock's linear map after a fit or the reference changed.
+
+        ``t_s = M(H_k(tau)) - t0`` with ``H_k(tau) = tau (1 + c_k) + a_k`` and
+        ``M(h) = (h - a_M) / (1 + c_M)``.
+        """
+        m = self._ref_fit()
+        t0 = self._ref_t0
+        ref_ok = m is not None and m.ready and t0 is not None
+        for ck in self._clocks.values():
+            if ck.identity:
+                ck.mappable = t0 is not None
+                ck.alpha, ck.beta = (0.0 - t0 if t0 is not None else math.nan), 1.0
+            elif ck.fit.ready and ref_ok:
+                ck.mappable = True
+                ck.beta = (1.0 + ck.fit.c) / (1.0 + m.c)
+                ck.alpha = (ck.fit.a - m.a) / (1.0 + m.c) - t0
+            else:
+                ck.mappable = False
+
     def _can_map(self, ck: _Clock) -> bool:
-        if ck.identity:
-            return self._ref_t0 is not None
-        return ck.fit.ready and self._ref_ready()
+        return ck.mappable
 
     def _raw_map(self, ck: _Clock, tau: float) -> float:
-        if ck.identity:
-            return tau - self._ref_t0
-        m = self._ref_fit()
-        return m.device_of(ck.fit.host_of(tau)) - self._ref_t0
+        return ck.alpha + ck.beta * tau
 
     def _map(self, ck: _Clock, s: ImuSample) -> ImuSample:
         tau = s.t_device_s
         if ck.corr and ck.last_tau is not None:
             step = self.p.max_slew * max(tau - ck.last_tau, 0.0)
             ck.corr = 0.0 if abs(ck.corr) <= step else ck.corr - math.copysign(step, ck.corr)
-        t = raw = self._raw_map(ck, tau) + ck.corr
+        t = raw = ck.alpha + ck.beta * tau + ck.corr
         prev = ck.seg_last_t.get(s.segment, -math.inf)
         if s.flags and s.flags & _DUPLICATE:
             t = max(t, prev)
@@ -284,6 +309,7 @@ class TimeAligner:
 
     def _after_refit(self, ck: _Clock, out: list[ImuSample]) -> None:
         """A fit changed: keep mapped times continuous and release buffers that became mappable."""
+        self._refresh()
         affected = [ck]
         if ck is self._ref_clock and self._M is None:
             affected = list(self._clocks.values())

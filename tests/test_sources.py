@@ -135,3 +135,22 @@ def test_unknown_suffix_and_missing(tmp_path):
     (tmp_path / "x.csv").write_text("a,b\n")
     with pytest.raises(RecordingError, match="unknown recording type"):
         open_recording(tmp_path / "x.csv")
+
+
+@pytest.mark.parametrize("protocol", ["xbus", "khub"])
+def test_synthetic_capture_roundtrip(tmp_path, protocol):
+    """Split messages, drifting clocks, all seven segments: every sample out, in time order."""
+    from kinestream.bench.drivers import synth_records
+    from kinestream.capture import CaptureWriter
+
+    ports, records = synth_records(protocol, seconds=6.0, seed=3)
+    path = tmp_path / "s.kcap"
+    with CaptureWriter(path, ports) as w:
+        for r in records:
+            w.write(*r)
+    src = open_recording(path)
+    t = np.array([s.t_s for s in src])
+    assert len(t) == 7 * 1200 and np.all(np.diff(t) >= 0)
+    for seg, st in src.stats.items():
+        assert st["samples"] == 1200, seg
+        assert all(st[k] == 0 for k in ERROR_KEYS), seg
