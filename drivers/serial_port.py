@@ -44,7 +44,7 @@ READ_BYTES = 65536
 BACKOFF_MIN_S = 0.5
 BACKOFF_MAX_S = 10.0
 #: On stop, keep reading until the ports have been quiet this long, s.
-FINAL_READ_S = 0.02
+FINAL_READ_S = 0.05
 #: ... but for at most this long (ports that keep streaming), s.
 FINAL_READ_MAX_S = 0.25
 

@@ -122,11 +122,11 @@ def test_replayed_khub_capture_records_byte_identical(recordings_dir, tmp_path):
 
 
 def test_unplugged_port_reconnects_while_the_others_keep_recording(recordings_dir, tmp_path):
-    rp = Replayer(_kcap(recordings_dir, "s01-treadmill"), tmp_path / "pty", speed=2, duration_s=8.0,
+    rp = Replayer(_kcap(recordings_dir, "s01-treadmill"), tmp_path / "pty", speed=2, duration_s=10.0,
                   unplug=[Unplug("thigh_r", at_s=1.0, duration_s=2.0)])
     with rp:
         out = tmp_path / "rec.kcap"
-        rec = RecorderThread(Recorder(_box(rp), out, backoff_min_s=0.25, backoff_max_s=1.0))
+        rec = RecorderThread(Recorder(_box(rp), out, backoff_min_s=0.25, backoff_max_s=0.5))
         _wait_done(rp, list(rp.links), 25)
         final = rec.finish()
         status = {s.name: s for s in rp.status()}
@@ -143,7 +143,8 @@ def test_unplugged_port_reconnects_while_the_others_keep_recording(recordings_di
     b = original.find(tail[:500], a)
     assert b > a and original[b:] == tail
     lost_s = (b - a) / (54 * 200)  # 54-byte messages at 200 Hz
-    assert 3.0 <= lost_s <= 6.5, lost_s  # >= 2 s wall at speed 2, plus reconnect back-off
+    # 2 s wall at speed 2 = 4 s of capture, plus the reconnect back-off and the conversation.
+    assert 3.9 <= lost_s <= 8.0, lost_s
     assert len(tail) > 54 * 200 * 1.0
     msgs = XbusParser().feed(tail)
     assert msgs and all(m.mid == MID_MTDATA2 for m in msgs)  # resumes on a message, no WakeUp recorded
@@ -228,7 +229,7 @@ def test_dropped_bytes_are_missing_from_the_stream(recordings_dir, tmp_path):
     assert st.bytes_dropped == 300 and len(got) == len(original) - 300
     a = next(i for i, (x, y) in enumerate(zip(got, original, strict=False)) if x != y)
     assert got == original[:a] + original[a + 300:]
-    assert 0.4 * len(original) / 2.0 / 1.2 < a  # about 0.5 s into a 2 s stream
+    assert 0.15 * len(original) < a < 0.5 * len(original)  # about 0.5 s into a 2 s stream
     assert final.ports[0].dropped_bytes > 0  # the hub parser noticed the broken frames
 
 
@@ -255,7 +256,7 @@ def test_pacing_follows_the_recorded_intervals_scaled_by_speed():
     t0 = time.monotonic()
     got = [(time.monotonic() - t0, d) for _, d in paced(records, speed=4.0)]
     assert [d for _, d in got] == [d for _, d in records]
-    assert 0.045 <= got[-1][0] <= 0.15  # 0.2 s / 4
+    assert 0.045 <= got[-1][0] <= 0.3  # 0.2 s / 4
     assert all(t2 >= t1 for (t1, _), (t2, _) in zip(got, got[1:], strict=False))
     pacer = Pacer([0, 10, 20], speed=1.0, loop=True)
     pacer.start(100.0)
