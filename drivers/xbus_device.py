@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import struct
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import serial
@@ -254,6 +255,39 @@ def configure_device(
     log.info("%s: device 0x%08X configured at %d Hz in %.2f s%s", port, device_id, output_rate_hz,
              duration, " (after WakeUp)" if woke_up else "")
     return XbusSession(device_id, woke_up, acked, (link.last_read_ns, tail), duration)
+
+
+def configure_hook(
+    ports: Sequence,
+    timeout_s: float = 0.5,
+    retries: int = 3,
+    default_rate_hz: int = 200,
+    on_session: Callable[[int, XbusSession], None] | None = None,
+) -> Callable[[int, serial.Serial], tuple[int, bytes] | None]:
+    """An ``on_open`` hook for :class:`~kinestream.drivers.serial_port.PortReader`.
+
+    Args:
+        ports: per port index, an object with ``protocol``, ``name`` and ``output_rate_hz``
+            (e.g. :class:`kinestream.config.PortConfig`); only ``"xbus"`` ports are configured.
+        timeout_s, retries: per-step answer timeout (s) and tries, see :func:`configure_device`.
+        default_rate_hz: rate used where ``output_rate_hz`` is ``None``, Hz.
+        on_session: called with ``(port index, XbusSession)`` after each successful configuration.
+
+    The hook runs :func:`configure_device` on every (re)open of an Xbus port and returns the
+    first data-stream bytes, so the reader delivers exactly the measurement stream. A
+    :class:`DeviceError` makes the reader close the port and retry with back-off.
+    """
+
+    def hook(index: int, ser: serial.Serial) -> tuple[int, bytes] | None:
+        port = ports[index]
+        if port.protocol != "xbus":
+            return None
+        session = configure_device(ser, port.name, port.output_rate_hz or default_rate_hz, timeout_s, retries)
+        if on_session is not None:
+            on_session(index, session)
+        return session.leftover
+
+    return hook
 
 
 class XbusDeviceEmulator:

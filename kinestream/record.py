@@ -34,7 +34,7 @@ from kinestream.config import BoxConfig
 from kinestream.drivers.khub import KhubParser
 from kinestream.drivers.serial_port import Chunk, PortReader, PortSpec, PortStatus
 from kinestream.drivers.xbus import MID_MTDATA2, XbusParser
-from kinestream.drivers.xbus_device import configure_device
+from kinestream.drivers.xbus_device import XbusSession, configure_hook
 from kinestream.errors import RecordingError
 
 log = logging.getLogger(__name__)
@@ -137,11 +137,12 @@ class Recorder:
                                  "choose a new name")
         self.configure = configure
         self.connect_timeout_s = connect_timeout_s
-        self._conv = (conversation_timeout_s, conversation_retries)
         self.device_ids: dict[int, int] = {}
         self.config_failures = [0] * len(config.ports)
         self._counters = [_Counter(p.protocol, p.sensors) for p in config.ports]
         self._lock = threading.Lock()
+        self._hook = configure_hook(config.ports, conversation_timeout_s, conversation_retries,
+                                    on_session=self._on_session)
         self._reader = PortReader(
             [PortSpec(p.name, p.path, p.baud) for p in config.ports],
             queue_size=65536,
@@ -153,20 +154,17 @@ class Recorder:
         self._writer: CaptureWriter | None = None
         self._t0 = 0.0
 
+    def _on_session(self, index: int, session: XbusSession) -> None:
+        with self._lock:
+            self.device_ids[index] = session.device_id
+
     def _on_open(self, index: int, ser) -> tuple[int, bytes] | None:
-        port = self.config.ports[index]
-        if port.protocol != "xbus":
-            return None
-        timeout_s, retries = self._conv
         try:
-            session = configure_device(ser, port.name, port.output_rate_hz or 200, timeout_s, retries)
+            return self._hook(index, ser)
         except Exception:
             with self._lock:
                 self.config_failures[index] += 1
             raise
-        with self._lock:
-            self.device_ids[index] = session.device_id
-        return session.leftover
 
     def _manifest(self) -> tuple[list[dict], dict]:
         ports = self.config.manifest_ports()

@@ -33,6 +33,7 @@ from kinestream.drivers.xbus import (
 from kinestream.drivers.xbus_device import (
     XbusDeviceEmulator,
     configure_device,
+    configure_hook,
     describe_error,
     output_configuration_payload,
     parse_output_configuration,
@@ -246,3 +247,20 @@ def test_output_configuration_payload_round_trip():
     assert describe_error(b"\x21") == "0x21 (invalid parameter)"
     assert describe_error(b"\x99") == "0x99"
     assert describe_error(b"") == "without an error code"
+
+
+def test_configure_hook_configures_xbus_ports_only(opened):
+    from kinestream.config import PortConfig
+
+    ports = [PortConfig("hub0", "/dev/null", "khub", sensors={0: "pelvis"}),
+             PortConfig("pelvis", "/dev/x", "xbus", segment="pelvis", output_rate_hz=None)]
+    sessions = []
+    hook = configure_hook(ports, timeout_s=0.3, default_rate_hz=400,
+                          on_session=lambda i, s: sessions.append((i, s)))
+    assert hook(0, None) is None  # hub ports have no conversation (the port is not touched)
+    emu = XbusDeviceEmulator(0xABCD)
+    dev = FakeDevice(emu)
+    leftover = hook(1, opened(dev))
+    assert [i for i, _ in sessions] == [1] and sessions[0][1].device_id == 0xABCD
+    assert emu.output_configuration[0] == (DID_PACKET_COUNTER, 400)
+    assert leftover == sessions[0][1].leftover and leftover[1].startswith(b"\xfa\xff\x36")
