@@ -112,8 +112,11 @@ def test_replayed_khub_capture_records_byte_identical(recordings_dir, tmp_path):
         rec = RecorderThread(Recorder(_box(rp), out))
         _wait_done(rp, ["hub0"], 15)
         final = rec.finish()
-    manifest, streams, _ = _streams(out)
+    manifest, streams, stamps = _streams(out)
     assert manifest["ports"][0]["sensors"]["0"] == "pelvis"
+    # Played with the recorded timing / speed: 5 s of capture in about 1 s.
+    span_s = (stamps[0][-1] - stamps[0][0]) * 1e-9
+    assert 0.85 <= span_s <= 1.3, span_s
     original = rp.original_stream("hub0")
     assert len(original) > 150_000
     assert streams[0] == original
