@@ -323,6 +323,11 @@ class TimeAligner:
                 out.extend(self._map(other, s) for s in other.pending)
                 other.pending.clear()
 
+    @property
+    def pending(self) -> int:
+        """Samples held back because their clock is not aligned yet."""
+        return sum(len(ck.pending) for ck in self._clocks.values())
+
     # ----------------------------------------------------------------------------------------
     def clock_info(self) -> dict[str, dict]:
         """Per clock: drift and offset against the reference clock, fit state.

@@ -95,6 +95,8 @@ class CaptureSource(Source):
         reorder_s: reorder buffer depth in output time, s.
         align: time-alignment tuning.
         rate_hz: nominal Xbus rate (used only before the device period is measured).
+        max_hold_s: while a clock is still being aligned (start-up, a port that starts late, a clock
+            jump) the merge holds output so those samples come out in order, for at most this long.
     """
 
     def __init__(
@@ -105,6 +107,7 @@ class CaptureSource(Source):
         reorder_s: float = 0.05,
         align: AlignParams | None = None,
         rate_hz: float = 200.0,
+        max_hold_s: float = 3.0,
     ) -> None:
         self.path = Path(path)
         self.reader = CaptureReader(self.path)
@@ -149,6 +152,8 @@ class CaptureSource(Source):
         self._done = False
         self.unknown_port_records = 0
         self._last_host: dict[int, int] = {}
+        self._hold_from: float | None = None
+        self._max_hold_s = max_hold_s
 
     def __next__(self) -> ImuSample:
         while self._ready_pos >= len(self._ready):
@@ -178,6 +183,15 @@ class CaptureSource(Source):
                     if a.t_s > self._t_max:
                         self._t_max = a.t_s
             limit = self._t_max - self._reorder_s
+            if self.aligner.pending:
+                # A clock is still warming up (start, late port, clock jump): hold the merge so its
+                # samples can be slotted in order, but never for more than max_hold_s.
+                if self._hold_from is None or not math.isfinite(self._hold_from):
+                    self._hold_from = self._t_max
+                if not math.isfinite(self._t_max) or self._t_max - self._hold_from < self._max_hold_s:
+                    limit = -math.inf
+            else:
+                self._hold_from = None
             while heap and heap[0][0] < limit:
                 self._ready.append(heapq.heappop(heap)[2])
             if self._ready:

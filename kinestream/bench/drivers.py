@@ -59,15 +59,19 @@ def synth_records(protocol: str, seconds: float, rate_hz: float = 200.0, read_s:
     records = []
     for port, t, msgs in streams:
         data = b"".join(msgs)
-        ends = np.cumsum([len(m) for m in msgs])
+        sizes = np.array([len(m) for m in msgs])
+        ends = np.cumsum(sizes)
+        byte_s = 10 / 921600
+        done = t + sizes * byte_s
         reads = np.arange(read_s, t[-1] + 2 * read_s, read_s) + rng.uniform(0, 0.002)
         pos = 0
         for r in reads:
-            k = int(np.searchsorted(t, r))  # messages sampled before the read
-            # Bytes of the message in flight also arrive partly.
+            # A message is sent from its sample time on, ~11 µs per byte at 921600 baud: whole messages
+            # before the read, and the one being transmitted arrives partly.
+            k = int(np.searchsorted(done, r))
             upto = ends[k - 1] if k else 0
-            if k < len(msgs):
-                upto += int(rng.integers(0, len(msgs[k])))
+            if k < len(msgs) and t[k] <= r:
+                upto += int((r - t[k]) / byte_s)
             if upto > pos:
                 records.append(CaptureRecord(int(r * 1e9), port, data[pos:upto]))
                 pos = upto
