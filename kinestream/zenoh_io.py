@@ -355,8 +355,8 @@ def box_of_key(key: str, prefix: str = "kinestream") -> str | None:
 
 def utc_iso(epoch_s: float) -> str:
     """UTC ISO 8601 text with milliseconds and ``Z``, e.g. ``2026-12-14T19:10:00.123Z``."""
-    d = _dt.datetime.fromtimestamp(epoch_s, tz=_dt.UTC)
-    return d.strftime("%Y-%m-%dT%H:%M:%S.") + f"{d.microsecond // 1000:03d}Z"
+    ms = int(round(epoch_s * 1000.0))
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(ms // 1000)) + f".{ms % 1000:03d}Z"
 
 
 def parse_utc(text: str) -> float:
@@ -402,6 +402,14 @@ def _round(x: float, nd: int = 3) -> float | None:
     return round(x, nd) if math.isfinite(x) else None
 
 
+def _rounded_list(x: np.ndarray, nd: int = 3) -> list[float | None]:
+    isfinite = math.isfinite
+    return [round(f, nd) if isfinite(f) else None for f in np.asarray(x, dtype=float).tolist()]
+
+
+_JOINT_SLICES = tuple((j.key, joint_slice(j)) for j in JOINTS)
+
+
 def angles_payload(a: JointAngles, box: str, seq: int, utc_epoch_s: float) -> dict:
     """The ``kinestream-angles/1`` JSON document of one output step.
 
@@ -409,13 +417,9 @@ def angles_payload(a: JointAngles, box: str, seq: int, utc_epoch_s: float) -> di
     per joint (``hip_r``...) with the three DOFs' one-sigma std (deg) and observability flags,
     in the joint's DOF order (flexion-like, adduction-like, rotation).
     """
-    ang = np.asarray(a.angles_deg, dtype=float)
-    std = np.asarray(a.std_deg, dtype=float)
-    obs = np.asarray(a.observable, dtype=bool)
-    quality = {}
-    for j in JOINTS:
-        sl = joint_slice(j)
-        quality[j.key] = {"std_deg": [_round(v) for v in std[sl]], "observable": [bool(v) for v in obs[sl]]}
+    ang = _rounded_list(a.angles_deg)
+    std = _rounded_list(a.std_deg)
+    obs = np.asarray(a.observable, dtype=bool).tolist()
     return {
         "schema": SCHEMA_ANGLES,
         "box": box,
@@ -423,10 +427,15 @@ def angles_payload(a: JointAngles, box: str, seq: int, utc_epoch_s: float) -> di
         "seq": int(seq),
         "time_s": _round(a.t_s, 6),
         "utc": utc_iso(utc_epoch_s),
-        "angles_deg": {c: _round(v) for c, v in zip(ANGLE_COLUMNS, ang, strict=True)},
-        "quality": quality,
+        "angles_deg": dict(zip(ANGLE_COLUMNS, ang, strict=True)),
+        "quality": {k: {"std_deg": std[sl], "observable": obs[sl]} for k, sl in _JOINT_SLICES},
         "calibration": CalibrationState(a.calibration).value,
     }
+
+
+def _dumps_plain(doc: dict) -> bytes:
+    """JSON of a document that already holds only plain values (the angle payloads)."""
+    return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
 
 
 # Packed layout, little-endian: magic "KSA1", u8 stage, u8 calibration, u16 reserved, u32 seq,
@@ -436,12 +445,13 @@ _MAGIC = b"KSA1"
 _STAGES = ("refined", "live")
 _CALIB = tuple(s.value for s in CalibrationState)
 PACKED_SIZE = _PACK.size
+_BIT_WEIGHTS = 1 << np.arange(18, dtype=np.int64)
 
 
 def pack_angles(a: JointAngles, seq: int, utc_epoch_s: float) -> bytes:
     """The compact ``kinestream-angles-packed/1`` payload (176 bytes, see docs/zenoh.md)."""
     obs = np.asarray(a.observable, dtype=bool)
-    bits = int(sum(1 << i for i in range(18) if obs[i]))
+    bits = int(np.dot(obs.astype(np.int64), _BIT_WEIGHTS))
     return _PACK.pack(
         _MAGIC, _STAGES.index(a.stage) if a.stage in _STAGES else 0,
         _CALIB.index(CalibrationState(a.calibration)),
@@ -761,7 +771,7 @@ class BoxPublisher:
                 self._skipped += 1
         key = self.keys.angles_for(stage)
         if self._publishers[key].matching_status.matching:
-            self._put(key, dumps(angles_payload(a, self.box_id, seq, utc)))
+            self._put(key, _dumps_plain(angles_payload(a, self.box_id, seq, utc)))
         else:
             self._skipped += 1
 
@@ -811,7 +821,7 @@ class BoxPublisher:
             config = dict(self._configuration)
         if name in ("angles", "angles/live"):
             item = latest.get("refined" if name == "angles" else "live")
-            return None if item is None else dumps(angles_payload(item[0], self.box_id, item[1], item[2]))
+            return None if item is None else _dumps_plain(angles_payload(item[0], self.box_id, *item[1:]))
         if name == "health":
             return health
         if name == "imu":
