@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 
 PROTOCOLS: tuple[str, ...] = ("xbus", "khub")
 MIN_RATE_HZ, MAX_RATE_HZ = 60.0, 400.0
+MAX_DURATION_S = 1800.0  #: longer runs: replay a capture in a loop (memory grows with duration)
 
 #: segment -> parent segment (the pelvis has none)
 PARENT: dict[str, str | None] = {
@@ -191,6 +192,25 @@ def imu_kinematics(
     return rot, pos, acc
 
 
+_BLOCK = 20_000  #: samples per kinematics evaluation (bounds the memory of long runs)
+
+
+def _blocks(n: int) -> list[slice]:
+    return [slice(i, min(n, i + _BLOCK)) for i in range(0, n, _BLOCK)]
+
+
+def _imu_signals(
+    motion: Motion, subject: Subject, segment: str, t_s: np.ndarray, soft_tissue: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """IMU orientation (N, 3, 3), position (N, 3) m, true specific force and angular rate, in blocks."""
+    n = len(t_s)
+    R, pos, f, w = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    for sl in _blocks(n):
+        rot, p, acc = imu_kinematics(motion, subject, segment, t_s[sl], soft_tissue)
+        R[sl], pos[sl], f[sl], w[sl] = rot.R, p, specific_force(rot.R, acc), rot.w
+    return R, pos, f, w
+
+
 def _quat_wxyz(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_quat(canonical=True, scalar_first=True)
 
@@ -218,8 +238,10 @@ def _check(kind: str, duration_s: float, rate_hz: float, protocol: str) -> None:
         raise SimulationError(
             f"rate {rate_hz:g} Hz is outside {MIN_RATE_HZ:g}-{MAX_RATE_HZ:g} Hz: pass --rate in that range"
         )
-    if not (1.0 <= duration_s <= 7200.0):
-        raise SimulationError(f"duration {duration_s:g} s is outside 1-7200 s: pass --duration in that range")
+    if not (1.0 <= duration_s <= MAX_DURATION_S):
+        raise SimulationError(
+            f"duration {duration_s:g} s is outside 1-{MAX_DURATION_S:g} s: pass --duration in that range"
+        )
     if protocol not in PROTOCOLS:
         raise SimulationError(f"unknown protocol {protocol!r}: choose one of {', '.join(PROTOCOLS)}")
 
@@ -240,7 +262,7 @@ def simulate(
 
     Args:
         kind: ``treadmill``, ``home`` or ``calibration``.
-        duration_s: length of the pelvis stream, s (1-7200).
+        duration_s: length of the pelvis stream, s (1-1800; about 1 GB of memory per 1000 s at 200 Hz).
         seed: motion, clock and sensor-noise seed.
         subject_seed: anthropometry/mounting seed (defaults to ``seed``); the same subject seed
             gives the same subject for every motion.
@@ -283,9 +305,7 @@ def simulate(
         t = clk.pelvis_time(t_dev)
         keep = t < truth_t[-1] + 0.5 / rate_hz
         n, t_dev, t = n[keep], t_dev[keep], t[keep]
-        rot, pos, acc_nav = imu_kinematics(motion, subject, seg, t, soft_tissue)
-        f_true = specific_force(rot.R, acc_nav)
-        w_true = rot.w
+        R_imu, pos, f_true, w_true = _imu_signals(motion, subject, seg, t, soft_tissue)
         err = draw_errors(np.random.default_rng(_seq(seed, subject_seed, 3, i)), spec, rate_hz, noise)
         acc, gyr, b_a, b_g, clip = measure(np.random.default_rng(_seq(seed, subject_seed, 4, i)),
                                            err, spec, t, f_true, w_true)
@@ -293,7 +313,7 @@ def simulate(
             t_dev = t  # a hub stamps every sensor with its one clock: the pelvis clock here
         segments[seg] = SegmentData(t, t_dev, clk.counter_origin + n.astype(np.int64), acc, gyr, clip)
         errors[seg] = err
-        truth.imu_q[seg] = _quat_wxyz(rot.R)
+        truth.imu_q[seg] = _quat_wxyz(R_imu)
         truth.imu_p_m[seg] = pos
         truth.acc_true_m_s2[seg] = f_true
         truth.gyr_true_rad_s[seg] = w_true
@@ -301,12 +321,17 @@ def simulate(
         truth.gyr_bias_rad_s[seg] = b_g
 
     report(0.9, "truth")
-    kin = segment_kinematics(motion, subject, truth_t)
-    frames = {seg: kin[seg].rot.R for seg in SEGMENTS}
+    frames = {seg: np.empty((len(truth_t), 3, 3)) for seg in SEGMENTS}
+    centres = {joint.key: np.empty((len(truth_t), 3)) for joint in JOINTS}
+    for sl in _blocks(len(truth_t)):
+        kin = segment_kinematics(motion, subject, truth_t[sl])
+        for seg in SEGMENTS:
+            frames[seg][sl] = kin[seg].rot.R
+        for joint in JOINTS:
+            centres[joint.key][sl] = kin[joint.distal].p
     truth.angles_deg = all_joint_angles_deg(frames)
     truth.segment_q = {seg: _quat_wxyz(R) for seg, R in frames.items()}
-    for joint in JOINTS:
-        truth.joint_centres_m[joint.key] = kin[joint.distal].p
+    truth.joint_centres_m = centres
     truth.imu_to_joint_m, truth.hinge_axis = _static_vectors(subject)
     report(1.0, "done")
     log.info("simulated %s, %.1f s at %g Hz, subject %d, seed %d", kind, duration_s, rate_hz,
