@@ -390,6 +390,10 @@ class _PortPlayer:
         if self.ready_at is None or self.ready_at > now:
             self.ready_at = now  # the host talks: it is open and configured
         if self.emulator is not None:
+            if self._pending_wakeup:
+                # The host spoke first: the device booted earlier and its WakeUp went unheard.
+                self._pending_wakeup = False
+                self.emulator.power_on(now)
             self.replies += self.emulator.receive(data, now)
 
     def _send_replies(self) -> None:

@@ -16,6 +16,7 @@ from kinestream.config import BoxConfig, PortConfig
 from kinestream.drivers.khub import KhubParser
 from kinestream.drivers.serial_port import PortReader, PortSpec
 from kinestream.drivers.xbus import MID_MTDATA2, MID_WAKEUP, XbusParser, encode_message
+from kinestream.drivers.xbus_device import configure_device
 from kinestream.errors import RecordingError
 from kinestream.record import Recorder
 from kinestream.replay import Drop, Pacer, Replayer, ReplayError, Unplug, paced
@@ -176,6 +177,25 @@ def test_without_configuration_the_device_streams_after_its_wakeup(recordings_di
     for entry in manifest["ports"]:
         assert streams[entry["index"]] == encode_message(MID_WAKEUP) + rp.original_stream(entry["segment"])
     assert waiting["thigh_r"] == "waiting"  # nobody opened it: it never streams
+
+
+def test_a_host_that_speaks_first_gets_no_wakeup_and_the_whole_stream(recordings_dir, tmp_path):
+    rp = Replayer(_kcap(recordings_dir, "s01-treadmill"), tmp_path / "pty", speed=5, duration_s=2.0)
+    sessions = []
+
+    def on_open(index, ser):
+        sessions.append(configure_device(ser, "pelvis", 200, wakeup_wait_s=0))
+        return sessions[-1].leftover
+
+    with rp:
+        reader = PortReader([PortSpec("pelvis", str(rp.links["pelvis"]))], on_open=on_open).start()
+        try:
+            _wait_done(rp, ["pelvis"], 15)
+        finally:
+            reader.stop()
+        got = b"".join(c.data for c in reader.drain())
+    assert len(sessions) == 1 and not sessions[0].woke_up
+    assert got == rp.original_stream("pelvis")
 
 
 def test_a_second_recording_reconfigures_the_streaming_device(recordings_dir, tmp_path):
