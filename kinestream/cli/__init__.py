@@ -34,11 +34,12 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
 def _register_all() -> None:
     from kinestream.cli import capture_tools as _capture_tools
     from kinestream.cli import capture_tools_live as _capture_tools_live
+    from kinestream.cli import estimate as _estimate
     from kinestream.cli import evaluate as _evaluate
     from kinestream.cli import monitor as _monitor
     from kinestream.cli import simulate as _simulate
 
-    for module in (_evaluate, _monitor, _capture_tools_live, _simulate, _capture_tools):
+    for module in (_evaluate, _monitor, _capture_tools_live, _simulate, _capture_tools, _estimate):
         module.register(app)
 
 

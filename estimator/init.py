@@ -1,0 +1,229 @@
+"""Data-driven initialisation of the body model, for any sensor mounting (no assumed IMU axes).
+
+Starting point: per-IMU orientations from the fusion front end (good tilt, arbitrary drifting heading
+per IMU). Walking down each leg (pelvis→thigh→shank→foot), for every joint:
+
+1. **Relative heading and joint-centre vectors.** The specific force of the joint centre seen from the
+   proximal and from the distal IMU must agree in nav:
+   ``R_P (f_P + K_P s_P) = Rz(ψ(t)) R_D (f_D + K_D s_D)``, with ``K = [ω]x² + [ω̇]x``. ``ψ(t) = ψ0 + ψ̇ t``
+   is the heading error of the distal IMU relative to the proximal one (a linear drift over a window).
+   Unknowns (ψ0, ψ̇, s_P, s_D) are found by nonlinear least squares started from a grid of ψ0, with a
+   small pull of the vectors toward zero that picks the point nearest the sensors along a hinge
+   axis (where the centre is not observable). The distal orientations are then heading-corrected.
+2. **Hinge axis** in both frames: the principal direction of the relative angular velocity
+   ``m = R_P^T R_D ω_D − ω_P`` (and the same seen from D).
+3. **Axis signs from anatomy**: the knee flexes (the shank's long axis tilts anterior relative to the
+   thigh's), so the knee axis that points to the subject's right makes
+   ``mean((z_thigh × z_shank)·k) < 0``. Every other axis is then made to point the same way as the knee
+   axes of that leg (hip axes ≈ knee axes ≈ right; ankle axes ≈ right).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.signal import butter, filtfilt
+
+from kinestream.estimator.factors_joint import skew
+
+log = logging.getLogger(__name__)
+
+#: Low-pass cut-off applied to gyro and accelerometer for the initialisation only, Hz.
+INIT_LOWPASS_HZ = 8.0
+#: Rate at which samples enter the initialisation least squares, Hz.
+INIT_RATE_HZ = 50.0
+#: Pull of the joint-centre vectors toward zero in the initialisation, (m/s²) per m.
+VECTOR_PULL = 0.3
+#: Heading grid for the start of the relative-heading search, rad.
+HEADING_GRID = np.radians(np.arange(0.0, 360.0, 45.0))
+
+
+@dataclass
+class JointInit:
+    """Result of the per-joint initialisation (vectors in the proximal/distal IMU frames, m)."""
+
+    psi0_rad: float
+    psi_rate_rad_s: float
+    s_prox: np.ndarray
+    s_dist: np.ndarray
+    rms_m_s2: float
+    axis_prox: np.ndarray | None = None
+    axis_dist: np.ndarray | None = None
+    axis_ratio: float = float("nan")  #: second/first singular value of the relative rate (hinge-ness)
+
+
+@dataclass
+class BodyInit:
+    """Initial orientations (heading-aligned), vectors and axes for one window."""
+
+    R: dict[str, np.ndarray]  #: segment -> (N, 3, 3) IMU→nav, heading-aligned
+    vectors: dict[str, np.ndarray] = field(default_factory=dict)  #: keys.VECTORS name -> (3,)
+    axes: dict[str, np.ndarray] = field(default_factory=dict)  #: keys.AXES name -> (3,) unit
+    joints: dict[str, JointInit] = field(default_factory=dict)  #: joint key -> details
+
+
+def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float = INIT_LOWPASS_HZ) -> np.ndarray:
+    """Zero-phase 2nd-order Butterworth low-pass along axis 0."""
+    if len(x) < 20 or cutoff_hz >= 0.5 * rate_hz:
+        return np.array(x, dtype=float)
+    b, a = butter(2, cutoff_hz / (0.5 * rate_hz))
+    return filtfilt(b, a, x, axis=0)
+
+
+def rot_z(psi: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations about nav z by psi (rad)."""
+    psi = np.atleast_1d(psi)
+    c, s = np.cos(psi), np.sin(psi)
+    R = np.zeros((len(psi), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def _K(w: np.ndarray, wdot: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) K = [ω]x² + [ω̇]x mapping a body-fixed lever arm to its extra specific force."""
+    W = np.stack([skew(x) for x in w])
+    Wd = np.stack([skew(x) for x in wdot])
+    return W @ W + Wd
+
+
+@dataclass
+class _Signals:
+    t: np.ndarray
+    R: np.ndarray
+    f: np.ndarray
+    w: np.ndarray
+    K: np.ndarray
+
+
+def _signals(t, R, acc, gyr, rate_hz, step) -> _Signals:
+    w = lowpass(gyr, rate_hz)
+    f = lowpass(acc, rate_hz)
+    wdot = np.gradient(w, t, axis=0)
+    sl = slice(None, None, step)
+    return _Signals(t[sl], R[sl], f[sl], w[sl], _K(w[sl], wdot[sl]))
+
+
+def init_joint(prox: _Signals, dist: _Signals) -> JointInit:
+    """Relative heading (ψ0, ψ̇) of the distal IMU and both joint-centre vectors (step 1)."""
+    t0 = prox.t[0]
+    tt = prox.t - t0
+    fP = np.einsum("nij,nj->ni", prox.R, prox.f)
+    RK_P = prox.R @ prox.K
+    fD = np.einsum("nij,nj->ni", dist.R, dist.f)
+    RK_D = dist.R @ dist.K
+
+    def residual(x):
+        psi0, rate, sp, sd = x[0], x[1], x[2:5], x[5:8]
+        Rz = rot_z(psi0 + rate * tt)
+        a_p = fP + RK_P @ sp
+        a_d = np.einsum("nij,nj->ni", Rz, fD + RK_D @ sd)
+        return np.concatenate([(a_p - a_d).ravel(), VECTOR_PULL * x[2:8]])
+
+    best = None
+    for psi0 in HEADING_GRID:
+        x0 = np.zeros(8)
+        x0[0] = psi0
+        sol = least_squares(residual, x0, method="lm", max_nfev=400)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    x = best.x
+    n = len(tt)
+    rms = float(np.sqrt(2.0 * best.cost / (3 * n)))
+    psi0 = float(np.arctan2(np.sin(x[0]), np.cos(x[0])))
+    return JointInit(psi0, float(x[1]), x[2:5].copy(), x[5:8].copy(), rms)
+
+
+def hinge_axes(prox: _Signals, dist: _Signals) -> tuple[np.ndarray, np.ndarray, float]:
+    """Principal relative-rotation axis in the proximal and the distal frame, and the hinge ratio."""
+    R_pd = np.swapaxes(prox.R, 1, 2) @ dist.R
+    m_p = np.einsum("nij,nj->ni", R_pd, dist.w) - prox.w
+    m_d = dist.w - np.einsum("nji,nj->ni", R_pd, prox.w)
+    _, s, vt = np.linalg.svd(m_p, full_matrices=False)
+    k_p = vt[0]
+    _, _, vt_d = np.linalg.svd(m_d, full_matrices=False)
+    k_d = vt_d[0]
+    # same physical axis: the distal axis seen in the proximal frame should agree with k_p
+    if np.mean(np.einsum("nij,j->ni", R_pd, k_d) @ k_p) < 0:
+        k_d = -k_d
+    return k_p, k_d, float(s[1] / s[0]) if s[0] > 0 else float("nan")
+
+
+def _mean_nav(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return np.einsum("nij,j->ni", R, v).mean(axis=0)
+
+
+def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.ndarray],
+               R_fused: dict[str, np.ndarray], rate_hz: float,
+               vectors_known: dict[str, np.ndarray] | None = None,
+               axes_known: dict[str, np.ndarray] | None = None) -> BodyInit:
+    """Heading-align all IMUs and identify vectors and axes (steps 1–3 of the module docstring).
+
+    Args:
+        t_s: common sample times (N,), s.
+        acc, gyr: segment -> (N, 3) specific force (m/s²) and bias-corrected rate (rad/s), IMU frame.
+        R_fused: segment -> (N, 3, 3) IMU→nav orientations from fusion (heading arbitrary per IMU).
+        rate_hz: sample rate of the grid, Hz.
+        vectors_known, axes_known: calibrated values; when given they replace the identified ones
+            (the heading alignment still runs).
+    """
+    step = max(1, int(round(rate_hz / INIT_RATE_HZ)))
+    R = {seg: np.array(R_fused[seg]) for seg in R_fused}
+    out = BodyInit(R=R)
+    for side in ("r", "l"):
+        chain = ("pelvis", f"thigh_{side}", f"shank_{side}", f"foot_{side}")
+        names = (("hip", f"pelvis>hip_{side}", f"thigh_{side}>hip_{side}"),
+                 ("knee", f"thigh_{side}>knee_{side}", f"shank_{side}>knee_{side}"),
+                 ("ankle", f"shank_{side}>ankle_{side}", f"foot_{side}>ankle_{side}"))
+        for (joint, vp, vd), p_seg, d_seg in zip(names, chain[:-1], chain[1:], strict=True):
+            sp = _signals(t_s, R[p_seg], acc[p_seg], gyr[p_seg], rate_hz, step)
+            sd = _signals(t_s, R[d_seg], acc[d_seg], gyr[d_seg], rate_hz, step)
+            ji = init_joint(sp, sd)
+            R[d_seg] = rot_z(ji.psi0_rad + ji.psi_rate_rad_s * (t_s - t_s[0])) @ R[d_seg]
+            sd = _signals(t_s, R[d_seg], acc[d_seg], gyr[d_seg], rate_hz, step)
+            ji.axis_prox, ji.axis_dist, ji.axis_ratio = hinge_axes(sp, sd)
+            out.joints[f"{joint}_{side}"] = ji
+            out.vectors[vp] = ji.s_prox
+            out.vectors[vd] = ji.s_dist
+            log.debug("init %s_%s: psi0 %.1f deg, drift %.3f deg/s, rms %.2f m/s2, hinge ratio %.2f",
+                      joint, side, np.degrees(ji.psi0_rad), np.degrees(ji.psi_rate_rad_s), ji.rms_m_s2,
+                      ji.axis_ratio)
+    if vectors_known:
+        out.vectors.update({k: np.asarray(v, float) for k, v in vectors_known.items()})
+    _set_axes(out, step)
+    if axes_known:
+        out.axes.update({k: np.asarray(v, float) / np.linalg.norm(v) for k, v in axes_known.items()})
+    return out
+
+
+def _set_axes(out: BodyInit, step: int) -> None:
+    """Axis values with anatomical signs (step 3)."""
+    R, vec = out.R, out.vectors
+    hip_pelvis = []
+    for side in ("r", "l"):
+        th, sh, ft = f"thigh_{side}", f"shank_{side}", f"foot_{side}"
+        knee = out.joints[f"knee_{side}"]
+        k_t = knee.axis_prox
+        z_t = np.einsum("nij,j->ni", R[th][::step], vec[f"{th}>hip_{side}"] - vec[f"{th}>knee_{side}"])
+        z_s = np.einsum("nij,j->ni", R[sh][::step], vec[f"{sh}>knee_{side}"] - vec[f"{sh}>ankle_{side}"])
+        k_nav = np.einsum("nij,j->ni", R[th][::step], k_t)
+        flex_cue = float(np.mean(np.einsum("ni,ni->n", np.cross(z_t, z_s), k_nav)))
+        sign = -1.0 if flex_cue > 0 else 1.0
+        k_t, k_s = sign * knee.axis_prox, sign * knee.axis_dist
+        out.axes[f"knee_{side}@{th}"] = k_t
+        out.axes[f"knee_{side}@{sh}"] = k_s
+        right_nav_t = _mean_nav(R[th][::step], k_t)
+        right_nav_s = _mean_nav(R[sh][::step], k_s)
+        hip = out.joints[f"hip_{side}"]
+        s = 1.0 if _mean_nav(R[th][::step], hip.axis_dist) @ right_nav_t > 0 else -1.0
+        out.axes[f"hip_{side}@{th}"] = s * hip.axis_dist
+        hip_pelvis.append(s * hip.axis_prox)
+        ank = out.joints[f"ankle_{side}"]
+        s = 1.0 if _mean_nav(R[sh][::step], ank.axis_prox) @ right_nav_s > 0 else -1.0
+        out.axes[f"ankle_{side}@{sh}"] = s * ank.axis_prox
+        out.axes[f"ankle_{side}@{ft}"] = s * ank.axis_dist
+        log.debug("knee_%s sign cue %.3f", side, flex_cue)
+    k = hip_pelvis[0] + hip_pelvis[1]
+    out.axes["hip@pelvis"] = k / np.linalg.norm(k)

@@ -1,0 +1,350 @@
+"""Windowed offline solve (paper §3.5): LM per window, hip I/E drift heuristic with restarts.
+
+Pipeline for a recording: resample all IMUs onto the pelvis clock (:func:`common_grid`), fuse each IMU
+(orientation + gyro bias), then per window (default 30 s): heading-align and identify vectors/axes
+(:mod:`kinestream.estimator.init`), build the graph (:mod:`kinestream.estimator.bodymodel`), run
+Levenberg–Marquardt with the paper's tolerances, apply the hip I/E drift heuristic (model.md §10.3),
+and compute the 18 angles at the full sample rate. Between keyframes the estimated orientation is the
+fused orientation carried by the keyframe correction (nav-side rotation, interpolated on SO(3)).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import gtsam
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from kinestream.conventions import JOINTS, SEGMENTS
+from kinestream.estimator import frames, init
+from kinestream.estimator import keys as K
+from kinestream.estimator.bodymodel import (
+    ModelOptions,
+    StaticPriors,
+    WindowData,
+    build_window,
+    used_axes,
+)
+
+log = logging.getLogger(__name__)
+
+HIP_VECTORS = ("pelvis>hip_r", "pelvis>hip_l", "thigh_r>hip_r", "thigh_l>hip_l")
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Offline solve settings.
+
+    Attributes:
+        window_s: window length, s (the paper cut 30 min into ~30 s subsets).
+        model: graph structure and noise.
+        max_iterations: LM iteration cap per run.
+        rel_tol, abs_tol: LM relative / absolute error-decrease tolerances (paper: 1e-4, 1e-6).
+        drift_threshold_deg_s: hip I/E slope above which the drift heuristic restarts, deg/s.
+        max_restarts: cap on drift restarts per window.
+    """
+
+    window_s: float = 30.0
+    model: ModelOptions = field(default_factory=ModelOptions)
+    max_iterations: int = 60
+    rel_tol: float = 1e-4
+    abs_tol: float = 1e-6
+    drift_threshold_deg_s: float = 0.05
+    max_restarts: int = 3
+
+
+@dataclass
+class Statics:
+    """Static model variables (IMU frames): vectors (m), unit axes, pelvis up, gyro/accel biases."""
+
+    vectors: dict[str, np.ndarray]
+    axes: dict[str, np.ndarray]
+    pelvis_up: np.ndarray
+    gyr_bias: dict[str, np.ndarray] = field(default_factory=dict)
+    acc_bias: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass
+class WindowResult:
+    """Outcome of one window."""
+
+    t_s: np.ndarray  #: (N,) sample times
+    R: dict[str, np.ndarray]  #: segment -> (N, 3, 3) estimated IMU→nav
+    statics: Statics
+    error_initial: float
+    error_final: float
+    iterations: int
+    restarts: int
+    runtime_s: float
+    hip_rotation_slope_deg_s: tuple[float, float]
+    converged: bool
+
+
+# ----------------------------------------------------------------------------------------- data
+def common_grid(recording) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Resample every IMU of a recording onto the pelvis sample times (linear interpolation).
+
+    Returns (t_s (N,), acc seg->(N, 3) m/s², gyr seg->(N, 3) rad/s). Samples flagged INVALID are
+    dropped before interpolation.
+    """
+    from kinestream.records import SampleFlag
+
+    segs = recording.segments
+    missing = [s for s in SEGMENTS if s not in segs]
+    if missing:
+        from kinestream.errors import RecordingError
+
+        raise RecordingError(f"recording lacks segment(s) {', '.join(missing)}; the body model needs all "
+                             f"seven IMUs ({', '.join(SEGMENTS)})")
+    t = np.asarray(segs["pelvis"].t_s, float)
+    acc, gyr = {}, {}
+    for seg in SEGMENTS:
+        s = segs[seg]
+        ok = (np.asarray(s.flags) & int(SampleFlag.INVALID)) == 0
+        ok &= np.isfinite(s.t_s) & np.all(np.isfinite(s.acc_m_s2), 1) & np.all(np.isfinite(s.gyr_rad_s), 1)
+        ts = np.asarray(s.t_s)[ok]
+        acc[seg] = np.column_stack([np.interp(t, ts, s.acc_m_s2[ok, i]) for i in range(3)])
+        gyr[seg] = np.column_stack([np.interp(t, ts, s.gyr_rad_s[ok, i]) for i in range(3)])
+    return t, acc, gyr
+
+
+def fuse(t_s, acc, gyr) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Smoothed fusion per IMU: (R seg->(N, 3, 3) IMU→nav, mean gyro bias seg->(3,) rad/s)."""
+    from kinestream.fusion.batch import run_batch
+
+    R, bg = {}, {}
+    for seg in SEGMENTS:
+        res = run_batch(t_s, acc[seg], gyr[seg], smooth=True)
+        q = res.q_wxyz
+        bad = ~np.isfinite(q[:, 0])
+        if bad.any():
+            first = int(np.flatnonzero(~bad)[0])
+            q = q.copy()
+            q[bad] = q[first]
+        R[seg] = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
+        bg[seg] = np.nanmedian(res.gyr_bias_rad_s, axis=0)
+    return R, bg
+
+
+# ----------------------------------------------------------------------------------------- LM
+def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, opts: SolveOptions):
+    p = gtsam.LevenbergMarquardtParams()
+    p.setlambdaInitial(1e-3)
+    p.setlambdaFactor(10.0)
+    p.setlambdaUpperBound(1e25)
+    p.setlambdaLowerBound(1e-10)
+    p.setMaxIterations(opts.max_iterations)
+    p.setRelativeErrorTol(opts.rel_tol)
+    p.setAbsoluteErrorTol(opts.abs_tol)
+    p.setLinearSolverType("MULTIFRONTAL_CHOLESKY")
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, p)
+    result = opt.optimize()
+    return result, opt.iterations(), graph.error(result)
+
+
+def _extract(values: gtsam.Values, kf: np.ndarray, opts: ModelOptions, pelvis_up) -> tuple[dict, Statics]:
+    R_kf = {seg: np.stack([values.atPose3(K.pose(seg, k)).rotation().matrix() for k in range(len(kf))])
+            for seg in SEGMENTS}
+    vecs = {n: np.array(values.atPoint3(K.vector(n))) for n in K.VECTORS}
+    axes = {n: np.array(values.atUnit3(K.axis(n)).point3()) for n in used_axes(opts)}
+    gb = {s: np.array(values.atConstantBias(K.bias(s)).gyroscope()) for s in SEGMENTS}
+    ab = {s: np.array(values.atConstantBias(K.bias(s)).accelerometer()) for s in SEGMENTS}
+    return R_kf, Statics(vecs, axes, pelvis_up, gb, ab)
+
+
+def interpolate_orientations(t_s: np.ndarray, kf: np.ndarray, R_kf: np.ndarray, R_init: np.ndarray
+                             ) -> np.ndarray:
+    """Full-rate orientations: R(t) = D(t) R_init(t), D the nav-side keyframe correction, slerped."""
+    D = R_kf @ np.swapaxes(R_init[kf], 1, 2)
+    if len(kf) == 1:
+        return D[0] @ R_init
+    slerp = Slerp(t_s[kf], Rotation.from_matrix(D))
+    tt = np.clip(t_s, t_s[kf[0]], t_s[kf[-1]])
+    return slerp(tt).as_matrix() @ R_init
+
+
+def hip_rotation(R_pelvis, R_thigh, M_pelvis, M_thigh, side: str) -> np.ndarray:
+    """Clinical hip rotation (rad), (N,), conventions.md sign."""
+    from kinestream.conventions import joint_angles_rad
+
+    joint = next(j for j in JOINTS if j.name == "hip" and j.side == side)
+    return np.unwrap(joint_angles_rad(R_pelvis @ M_pelvis, R_thigh @ M_thigh, joint)[:, 2])
+
+
+def _drift_correct(values: gtsam.Values, t_kf: np.ndarray, kf_count: int, statics: Statics,
+                   threshold_rad_s: float) -> tuple[gtsam.Values | None, tuple[float, float]]:
+    """Hip I/E drift heuristic (model.md §10.3): new initial values with zero I/E slope, or None."""
+    R_kf, _ = {}, None
+    for seg in SEGMENTS:
+        R_kf[seg] = np.stack([values.atPose3(K.pose(seg, k)).rotation().matrix() for k in range(kf_count)])
+    M = frames.static_frames(statics.vectors, statics.axes, statics.pelvis_up)
+    new = gtsam.Values(values)
+    slopes, changed = [], False
+    tt = t_kf - t_kf[0]
+    for side in ("r", "l"):
+        ie = hip_rotation(R_kf["pelvis"], R_kf[f"thigh_{side}"], M["pelvis"], M[f"thigh_{side}"], side)
+        m, _ = np.polyfit(tt, ie, 1)
+        slopes.append(float(np.degrees(m)))
+        if abs(m) <= threshold_rad_s:
+            continue
+        changed = True
+        delta = -m * tt  # wanted change of the clinical angle
+        sign = 1.0 if side == "r" else -1.0
+        th = f"thigh_{side}"
+        for k in range(kf_count):
+            x_th = values.atPose3(K.pose(th, k))
+            hip_c = x_th.transformFrom(statics.vectors[f"{th}>hip_{side}"])
+            z_nav = R_kf[th][k] @ M[th][:, 2]
+            Rot = Rotation.from_rotvec(sign * delta[k] * z_nav).as_matrix()
+            for seg in (th, f"shank_{side}", f"foot_{side}"):
+                x = values.atPose3(K.pose(seg, k))
+                Rn = Rot @ x.rotation().matrix()
+                pn = hip_c + Rot @ (x.translation() - hip_c)
+                new.update(K.pose(seg, k), gtsam.Pose3(gtsam.Rot3(Rn), pn))
+                new.update(K.vel(seg, k), Rot @ values.atVector(K.vel(seg, k)))
+    return (new if changed else None), (slopes[0], slopes[1])
+
+
+def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: StaticPriors | None,
+                 opts: SolveOptions, known: Statics | None = None) -> WindowResult:
+    """Initialise, build and solve one window; returns full-rate orientations and statics.
+
+    Args:
+        data: IMU data on the common grid (raw gyro; ``data.gyr_bias`` = fusion bias).
+        R_fused: fused orientations per segment (N, 3, 3).
+        priors: prior means/sigmas of the statics; None = self-calibration with data-driven priors.
+        known: statics to initialise from (e.g. a calibration or the previous window).
+    """
+    t0 = time.perf_counter()
+    rate = 1.0 / float(np.median(np.diff(data.t_s)))
+    gyr_c = {s: data.gyr[s] - data.gyr_bias[s] for s in SEGMENTS}
+    bi = init.initialise(data.t_s, data.acc, gyr_c, R_fused, rate,
+                         None if known is None else known.vectors, None if known is None else known.axes)
+    pelvis_up = frames.mean_up(data.acc["pelvis"]) if known is None else known.pelvis_up
+    if priors is None:
+        nz = opts.model.noise
+        priors = StaticPriors(dict(bi.vectors), dict(bi.axes),
+                              {n: nz.vector_prior_sigma for n in bi.vectors},
+                              {n: nz.axis_prior_sigma for n in bi.axes})
+    wg = build_window(data, bi.R, bi.vectors, bi.axes, priors, opts.model)
+    err0 = wg.graph.error(wg.values)
+    values, iters, err = _lm(wg.graph, wg.values, opts)
+    _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up)
+    t_kf = data.t_s[wg.kf_idx]
+    restarts = 0
+    slopes = (float("nan"), float("nan"))
+    thr = np.radians(opts.drift_threshold_deg_s)
+    while True:
+        cand, slopes = _drift_correct(values, t_kf, len(wg.kf_idx), statics, thr)
+        if cand is None or restarts >= opts.max_restarts:
+            break
+        restarts += 1
+        v2, it2, err2 = _lm(wg.graph, cand, opts)
+        iters += it2
+        log.debug("drift restart %d: slopes %.3f/%.3f deg/s, error %.1f -> %.1f", restarts, *slopes,
+                  err, err2)
+        if err2 >= 0.99 * err:
+            break
+        values, err = v2, err2
+        _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up)
+    R_kf, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up)
+    R_full = {s: interpolate_orientations(data.t_s, wg.kf_idx, R_kf[s], bi.R[s]) for s in SEGMENTS}
+    runtime = time.perf_counter() - t0
+    converged = bool(np.isfinite(err) and err <= err0)
+    log.info("window %.1f-%.1f s: error %.1f -> %.1f in %d iterations, %d drift restarts, %.1f s",
+             data.t_s[0], data.t_s[-1], err0, err, iters, restarts, runtime)
+    return WindowResult(data.t_s, R_full, statics, err0, err, iters, restarts, runtime, slopes, converged)
+
+
+def angles_for_window(res: WindowResult, acc_pelvis: np.ndarray | None = None) -> np.ndarray:
+    """(N, 18) degrees for a solved window (foot frames from the window's mean ankle pose)."""
+    st = res.statics
+    M = frames.static_frames(st.vectors, st.axes, st.pelvis_up)
+    for s in ("r", "l"):
+        M[f"foot_{s}"] = frames.foot_frame(res.R[f"shank_{s}"], M[f"shank_{s}"], res.R[f"foot_{s}"])
+    return frames.joint_angles_deg(res.R, M)
+
+
+def window_slices(n: int, rate_hz: float, window_s: float) -> list[slice]:
+    """Contiguous windows of about ``window_s``; a short tail (< half a window) joins the last one."""
+    w = max(2, int(round(window_s * rate_hz)))
+    starts = list(range(0, n, w))
+    if len(starts) > 1 and n - starts[-1] < w // 2:
+        starts.pop()
+    return [slice(s, (starts[i + 1] if i + 1 < len(starts) else n)) for i, s in enumerate(starts)]
+
+
+@dataclass
+class SolveResult:
+    """Angles of a recording and per-window diagnostics."""
+
+    t_s: np.ndarray
+    angles_deg: np.ndarray
+    windows: list[WindowResult]
+
+
+def window_data(t, acc, gyr, bias_g, sl: slice) -> WindowData:
+    return WindowData(t[sl], {s: acc[s][sl] for s in SEGMENTS}, {s: gyr[s][sl] for s in SEGMENTS},
+                      dict(bias_g))
+
+
+def solve_arrays(t, acc, gyr, priors: StaticPriors | None, known: Statics | None, opts: SolveOptions,
+                 progress: Callable[[int, int], None] | None = None) -> SolveResult:
+    """Solve a whole recording given on the common grid."""
+    R_f, bg = fuse(t, acc, gyr)
+    rate = 1.0 / float(np.median(np.diff(t)))
+    out = np.full((len(t), 18), np.nan)
+    results = []
+    slices = window_slices(len(t), rate, opts.window_s)
+    for i, sl in enumerate(slices):
+        data = window_data(t, acc, gyr, bg, sl)
+        res = solve_window(data, {s: R_f[s][sl] for s in SEGMENTS}, priors, opts, known)
+        out[sl] = angles_for_window(res)
+        results.append(res)
+        if progress is not None:
+            progress(i + 1, len(slices))
+    return SolveResult(t, out, results)
+
+
+def priors_from_statics(st: Statics, opts: ModelOptions, hip_sigma: float | None = None,
+                        other_sigma: float | None = None, axis_sigma: float | None = None) -> StaticPriors:
+    """Priors centred on known statics: the four hip-connected vectors get ``hip_sigma``."""
+    nz = opts.noise
+    hs = nz.vector_prior_sigma_calibrated if hip_sigma is None else hip_sigma
+    os_ = nz.vector_prior_sigma if other_sigma is None else other_sigma
+    ax = nz.axis_prior_sigma_calibrated if axis_sigma is None else axis_sigma
+    return StaticPriors(dict(st.vectors), dict(st.axes),
+                        {n: (hs if n in HIP_VECTORS else os_) for n in st.vectors},
+                        {n: ax for n in st.axes})
+
+
+__all__ = ["SolveOptions", "Statics", "WindowResult", "SolveResult", "common_grid", "fuse", "solve_window",
+           "solve_arrays", "angles_for_window", "priors_from_statics", "window_slices", "replace"]
+
+
+def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | None = None,
+                           progress: Callable[[int, int], None] | None = None) -> SolveResult:
+    """The offline method on a recording on the common grid.
+
+    With a :class:`~kinestream.estimator.calibration.Calibration`, every window starts from its
+    statics and gets priors on them (tight on the four hip-connected vectors: paper augmentation 1).
+    Without one, the first window is solved with data-driven priors and its statics then play the
+    calibration's role for all windows (self-calibration).
+    """
+    opts = opts or SolveOptions()
+    if calibration is None:
+        rate = 1.0 / float(np.median(np.diff(t)))
+        first = window_slices(len(t), rate, opts.window_s)[0]
+        R_f, bg = fuse(t[first], {s: acc[s][first] for s in SEGMENTS}, {s: gyr[s][first] for s in SEGMENTS})
+        res0 = solve_window(window_data(t, acc, gyr, bg, first), R_f, None, opts)
+        known = res0.statics
+        priors = priors_from_statics(known, opts.model, hip_sigma=opts.model.noise.vector_prior_sigma)
+        log.warning("no calibration: self-calibrated from the first %.0f s", t[first][-1] - t[first][0])
+    else:
+        known = calibration.statics
+        priors = priors_from_statics(known, opts.model)
+    return solve_arrays(t, acc, gyr, priors, known, opts, progress)
