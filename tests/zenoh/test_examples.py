@@ -3,12 +3,28 @@
 from __future__ import annotations
 
 import json
+import select
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def _read_lines(proc: subprocess.Popen, n: int, timeout: float) -> list[str]:
+    lines: list[str] = []
+    deadline = time.monotonic() + timeout
+    while len(lines) < n and time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stdout], [], [], 0.1)
+        if ready:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+    assert len(lines) == n, f"example printed {lines!r} within {timeout} s"
+    return lines
 
 
 def test_knee_flexion_example_prints_values_and_stops_on_ctrl_c(endpoint, fake_box):
@@ -17,7 +33,7 @@ def test_knee_flexion_example_prints_values_and_stops_on_ctrl_c(endpoint, fake_b
     ex = subprocess.Popen([sys.executable, str(EXAMPLES / "knee_flexion.py"), endpoint],
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        lines = [ex.stdout.readline() for _ in range(3)]
+        lines = _read_lines(ex, 3, timeout=20.0)
         ex.send_signal(signal.SIGINT)
         _, err = ex.communicate(timeout=10)
     finally:
