@@ -276,7 +276,7 @@ def write_recording(
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
     (out / "truth_imu.npz").write_bytes(_npz_bytes(truth_arrays(result)))
     report(1.0, "written")
-    log.info("wrote %s (%s, %d ports, %d reads)", out, result.protocol, len(ports), len(host_ns))
+    log.info("wrote %s (%s, %d port(s), %d reads)", out, result.protocol, len(ports), len(host_ns))
     return out
 
 
