@@ -570,6 +570,7 @@ class BoxPublisher:
     Use as a context manager (``with BoxPublisher(settings, "box1") as pub: ...``) from the process
     that runs the pipeline; open it after any fork (Zenoh is not fork-safe). All ``publish_*`` and
     ``set_*`` methods are safe to call from the pipeline thread: they never block on the network.
+    Call them from one thread (the pipeline's); the counters are not locked.
 
     Args:
         settings: how to open the session.
@@ -599,6 +600,7 @@ class BoxPublisher:
         # counters written by the caller's thread
         self._dropped = 0
         self._superseded = 0
+        self._rejected = 0
         # counters written by the worker
         self._published = 0
         self._skipped = 0
@@ -681,7 +683,8 @@ class BoxPublisher:
     def stats(self) -> PublisherStats:
         """Current counters (see :class:`PublisherStats`)."""
         return PublisherStats(published=self._published, dropped=self._dropped,
-                              superseded=self._superseded, skipped=self._skipped, errors=self._errors,
+                              superseded=self._superseded, skipped=self._skipped,
+                              errors=self._errors + self._rejected,
                               queue_depth=len(self._queue), queue_capacity=self._cap)
 
     def publish_angles(self, a: JointAngles) -> None:
@@ -701,7 +704,7 @@ class BoxPublisher:
         if segment not in SEGMENTS:
             self._warn_once(f"seg:{segment}", "imu status for unknown segment %r ignored (expected %s)",
                             segment, ", ".join(SEGMENTS))
-            self._errors += 1
+            self._rejected += 1
             return
         self._put_slot(f"imu:{segment}", ("imu", (segment, dict(status), time.time())))
 
