@@ -78,11 +78,12 @@ def _pct(v: np.ndarray, q: float) -> str:
 
 
 def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="python -m kinestream.bench zenoh", description=__doc__.splitlines()[0])
-    ap.add_argument("--count", type=int, default=1000)
+    ap = argparse.ArgumentParser(prog="python -m kinestream.bench zenoh",
+                                 description="Publish -> receive latency of angles, 2 processes, loopback.")
+    ap.add_argument("--count", type=int, default=1000, help="messages per payload format")
     ap.add_argument("--rate", type=float, default=100.0, help="messages per second")
-    ap.add_argument("--transport", choices=("unix", "tcp"), default="unix")
-    ap.add_argument("--port", type=int, default=27450)
+    ap.add_argument("--transport", choices=("unix", "tcp"), default="unix", help="loopback transport")
+    ap.add_argument("--port", type=int, default=27450, help="tcp port on 127.0.0.1")
     ap.add_argument("--role", choices=("publisher", "subscriber"), default="publisher",
                     help=argparse.SUPPRESS)
     ap.add_argument("--connect", help=argparse.SUPPRESS)
