@@ -43,11 +43,17 @@ def signal(port: int, n: int) -> tuple[tuple[float, float, float], tuple[float, 
     """Specific force (m/s², ~gravity on z) and angular rate (rad/s) of port ``port`` at sample ``n``.
 
     Values are exact in float32 (multiples of 1/64 and 1/1024), so decoded samples compare equal.
+    The gyro y value carries ``n % 8192`` (:func:`sample_index` reads it back) and acc y the port.
     """
     ph = (n % 200) / 200.0 * 2.0 * math.pi
-    acc = (round(math.sin(ph + port) * 64) / 64, round(math.cos(ph) * 64) / 64 + port / 8, 9.8125)
-    gyr = (round(math.sin(2 * ph) * 1024) / 1024, port / 1024, -round(math.cos(ph) * 1024) / 1024)
+    acc = (round(math.sin(ph + port) * 64) / 64, port / 8, 9.8125)
+    gyr = (round(math.sin(2 * ph) * 1024) / 1024, (n % 8192) / 1024, -round(math.cos(ph) * 1024) / 1024)
     return acc, gyr
+
+
+def sample_index(gyr) -> int:
+    """The sample number ``n`` (mod 8192) carried in a decoded gyro vector from :func:`signal`."""
+    return int(round(float(gyr[1]) * 1024))
 
 
 def write_capture(path: Path, seconds: float, faults: list[Fault] = (), rate_hz: int = 200,
