@@ -1,0 +1,115 @@
+"""Segment frames and angle conventions: a known rotation of the distal segment changes exactly one
+angle by exactly that amount, on both sides; pelvis frame per paper Eq. 1–2."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from kinestream.conventions import ANGLE_COLUMNS
+from kinestream.estimator import frames
+
+
+def _rot(axis, ang):
+    return Rotation.from_rotvec(np.asarray(axis, float) / np.linalg.norm(axis) * ang).as_matrix()
+
+
+def _random_body(rng):
+    """IMU orientations (1, 3, 3) and anatomical M per segment with random mountings."""
+    R = {s: Rotation.random(random_state=rng).as_matrix()[None] for s in
+         ("pelvis", "thigh_r", "thigh_l", "shank_r", "shank_l", "foot_r", "foot_l")}
+    M = {s: Rotation.random(random_state=rng).as_matrix() for s in R}
+    return R, M
+
+
+def _col(name):
+    return ANGLE_COLUMNS.index(name)
+
+
+@pytest.mark.parametrize("side", ["r", "l"])
+@pytest.mark.parametrize("joint,prox,dist,flex_name,flex_sign", [
+    ("hip", "pelvis", "thigh", "hip_flexion", 1.0),
+    ("knee", "thigh", "shank", "knee_flexion", -1.0),
+    ("ankle", "shank", "foot", "ankle_dorsiflexion", 1.0),
+])
+def test_known_rotation_changes_one_angle(side, joint, prox, dist, flex_name, flex_sign):
+    rng = np.random.default_rng(11)
+    R, M = _random_body(rng)
+    # start from a pose with moderate angles: distal frame = proximal frame rotated a little
+    p = prox if prox == "pelvis" else f"{prox}_{side}"
+    d = f"{dist}_{side}"
+    A_p = R[p][0] @ M[p]
+    A_d = A_p @ Rotation.from_euler("XYZ", [0.3, 0.1, -0.2]).as_matrix()
+    R[d] = (A_d @ M[d].T)[None]
+    base = frames.joint_angles_deg(R, M)[0]
+    delta = np.radians(7.0)
+    chain = {"hip": ("thigh", "shank", "foot"), "knee": ("shank", "foot"), "ankle": ("foot",)}[joint]
+    chain = [f"{c}_{side}" for c in chain]
+
+    def rotated(rot):
+        """The whole chain distal of the joint rotated rigidly: only this joint's angles change."""
+        out = dict(R)
+        for c in chain:
+            out[c] = (rot @ R[c][0])[None]
+        return out
+
+    # flexion: rotate the distal chain about the proximal anatomical x axis (nav)
+    Rf = rotated(_rot(A_p[:, 0], delta))
+    diff = frames.joint_angles_deg(Rf, M)[0] - base
+    i = _col(f"{flex_name}_{side}")
+    assert diff[i] == pytest.approx(flex_sign * 7.0, abs=1e-9)
+    others = np.delete(np.arange(18), i)
+    np.testing.assert_allclose(diff[others], 0.0, atol=1e-9)
+    # axial rotation: rotate the distal chain about the distal anatomical z axis
+    Rr = rotated(_rot(A_d[:, 2], delta))
+    diff = frames.joint_angles_deg(Rr, M)[0] - base
+    i = _col(f"{joint}_rotation_{side}")
+    assert diff[i] == pytest.approx((1.0 if side == "r" else -1.0) * 7.0, abs=1e-9)
+    np.testing.assert_allclose(np.delete(diff, i), 0.0, atol=1e-9)
+
+
+def test_aligned_frames_give_zero_angles():
+    rng = np.random.default_rng(2)
+    R, M = _random_body(rng)
+    A = R["pelvis"][0] @ M["pelvis"]
+    for s in R:
+        R[s] = (A @ M[s].T)[None]
+    np.testing.assert_allclose(frames.joint_angles_deg(R, M), 0.0, atol=1e-9)
+
+
+def test_pelvis_frame_eq_1_2():
+    s_r, s_l = np.array([0.1, 0.05, -0.2]), np.array([0.1, -0.13, -0.18])
+    up = np.array([0.2, 0.1, 1.0])
+    M = frames.pelvis_frame(s_r, s_l, up)
+    np.testing.assert_allclose(M.T @ M, np.eye(3), atol=1e-12)
+    assert np.linalg.det(M) == pytest.approx(1.0)
+    np.testing.assert_allclose(M[:, 0], (s_r - s_l) / np.linalg.norm(s_r - s_l), atol=1e-12)
+    # z is the up direction made orthogonal to x (lies in the x-up plane, positive along up)
+    assert M[:, 2] @ up > 0
+    assert abs(np.linalg.det(np.column_stack([M[:, 0], M[:, 2], up]))) < 1e-12
+
+
+def test_mean_rotation_and_foot_frame():
+    rng = np.random.default_rng(5)
+    R0 = Rotation.random(random_state=rng).as_matrix()
+    small = Rotation.from_rotvec(rng.normal(scale=0.05, size=(200, 3))).as_matrix()
+    small_mean = frames.mean_rotation(small)
+    Rs = R0 @ small
+    np.testing.assert_allclose(frames.mean_rotation(Rs), R0 @ small_mean, atol=1e-9)
+    # foot frame: equals the shank frame at the mean pose, so mean ankle angles are ~0
+    R_sh = Rotation.random(10, random_state=rng).as_matrix()
+    rel = Rotation.from_rotvec(rng.normal(scale=0.05, size=(10, 3))).as_matrix()
+    C = Rotation.random(random_state=rng).as_matrix()
+    R_ft = R_sh @ rel @ C
+    M_sh = Rotation.random(random_state=rng).as_matrix()
+    M_ft = frames.foot_frame(R_sh, M_sh, R_ft)
+    mean_rel = frames.mean_rotation(np.swapaxes(R_sh @ M_sh, 1, 2) @ (R_ft @ M_ft))
+    np.testing.assert_allclose(mean_rel, np.eye(3), atol=2e-3)
+
+
+def test_mean_up_from_specific_force():
+    up = np.array([0.3, -0.2, 0.93])
+    up /= np.linalg.norm(up)
+    acc = 9.81 * up + np.random.default_rng(0).normal(scale=0.3, size=(500, 3))
+    np.testing.assert_allclose(frames.mean_up(acc), up, atol=0.01)
