@@ -11,12 +11,17 @@ A capture is a byte-exact log of one or more serial ports::
 
 :class:`CaptureWriter` appends records and flushes + fsyncs at least every ``flush_s`` seconds, so a
 power loss loses at most that much. It never overwrites: opening an existing path raises
-:class:`~kinestream.errors.RecordingError`. :class:`CaptureReader` iterates the records and stops at a
-partial last record, counting its bytes in ``truncated_bytes``.
+:class:`~kinestream.errors.RecordingError`. A failed write (disk full, I/O error) never raises: the
+file is cut back to its last whole record, the records of that flush are counted as lost
+(``records_lost``, ``write_errors``, ``last_write_error``) and the next flush tries again, so
+recording resumes by itself once space is free and the file never holds a broken record.
+:class:`CaptureReader` iterates the records and stops at a partial last record, counting its bytes
+in ``truncated_bytes``.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -36,6 +41,8 @@ _MLEN = struct.Struct("<I")
 _RECORD_HEADER = struct.Struct("<QHI")
 #: Largest record payload a reader accepts (a larger length field means a corrupt file).
 MAX_RECORD_BYTES = 64 * 1024 * 1024
+#: Buffered record bytes that trigger a write before the next flush time.
+_WRITE_BYTES = 64 * 1024
 _PROTOCOLS = ("xbus", "khub")
 
 
@@ -107,20 +114,34 @@ class CaptureWriter:
             blob = json.dumps(manifest).encode("utf-8")
         except (TypeError, ValueError) as exc:
             raise RecordingError(f"{self.path}: manifest is not JSON-serialisable ({exc})") from None
+        self.flush_s = float(flush_s)
+        self.records = 0
+        self.bytes_written = 0
+        self.records_lost = 0
+        self.bytes_lost = 0
+        self.write_errors = 0
+        self.last_write_error: str | None = None
         try:
-            self._f = open(self.path, "xb")
+            self._f = self._open_file()
         except FileExistsError:
             raise RecordingError(
                 f"{self.path}: file exists; captures are never overwritten, choose a new name"
             ) from None
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot create capture file ({exc.strerror})") from None
-        self.flush_s = float(flush_s)
-        self.records = 0
-        self.bytes_written = 0
-        self._f.write(MAGIC + _MLEN.pack(len(blob)) + blob)
+        self._buf = bytearray(MAGIC + _MLEN.pack(len(blob)) + blob)
+        self._pending = (0, 0)  # records, payload bytes in the buffer
+        self._good = 0  # file offset after the last whole record on disk
+        self._failing = False
         self._sync()
+        if self.write_errors:
+            self._f.close()
+            raise RecordingError(f"{self.path}: cannot write the capture header ({self.last_write_error})")
         self._last_sync = time.monotonic()
+
+    def _open_file(self):
+        """The unbuffered file object (buffering is done here, so a failed write can be undone)."""
+        return open(self.path, "xb", buffering=0)
 
     @property
     def manifest_ports(self) -> list[dict]:
@@ -132,29 +153,84 @@ class CaptureWriter:
             raise RecordingError(f"{self.path}: write after close")
         if port not in self._port_ids:
             raise RecordingError(f"{self.path}: port {port} is not in the manifest")
-        self._f.write(_RECORD_HEADER.pack(int(host_ns), port, len(data)))
-        self._f.write(data)
+        self._buf += _RECORD_HEADER.pack(int(host_ns), port, len(data))
+        self._buf += data
         self.records += 1
         self.bytes_written += len(data)
+        n, b = self._pending
+        self._pending = (n + 1, b + len(data))
         now = time.monotonic()
         if now - self._last_sync >= self.flush_s:
             self._sync()
             self._last_sync = now
+        elif len(self._buf) >= _WRITE_BYTES:
+            self._commit()
 
     def flush(self) -> None:
         """Flush and fsync now."""
         if not self._f.closed:
             self._sync()
 
+    def _commit(self) -> bool:
+        """Write the buffer; on failure cut the file back to its last whole record. True if written."""
+        data = bytes(self._buf)
+        try:
+            done = 0
+            while done < len(data):
+                n = self._f.write(data[done:] if done else data)
+                if not n:
+                    raise OSError(errno.EIO, "write returned 0 bytes")
+                done += n
+        except OSError as exc:
+            self._lost(exc)
+            return False
+        self._good += len(self._buf)
+        self._buf.clear()
+        self._pending = (0, 0)
+        if self._failing:
+            self._failing = False
+            log.warning("%s: writing again after %d failed writes (%d records lost so far)", self.path,
+                        self.write_errors, self.records_lost)
+        return True
+
+    def _lost(self, exc: OSError) -> None:
+        n, b = self._pending
+        self.records -= n
+        self.bytes_written -= b
+        self.records_lost += n
+        self.bytes_lost += b
+        self.write_errors += 1
+        self.last_write_error = exc.strerror or str(exc)
+        self._buf.clear()
+        self._pending = (0, 0)
+        try:
+            self._f.truncate(self._good)
+            self._f.seek(self._good)
+        except OSError as exc2:
+            log.error("%s: cannot cut the file back after a failed write (%s)", self.path, exc2.strerror)
+        if not self._failing:
+            self._failing = True
+            log.error("%s: write failed (%s); %d records lost, retrying at the next flush", self.path,
+                      self.last_write_error, n)
+
     def _sync(self) -> None:
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        if self._commit():
+            try:
+                os.fsync(self._f.fileno())
+            except OSError as exc:
+                self.write_errors += 1
+                self.last_write_error = exc.strerror or str(exc)
+                log.error("%s: fsync failed (%s)", self.path, self.last_write_error)
 
     def close(self) -> None:
-        """Flush, fsync and close (idempotent)."""
+        """Flush, fsync and close (idempotent; a failed last write is counted, not raised)."""
         if not self._f.closed:
             self._sync()
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError as exc:
+                self.write_errors += 1
+                self.last_write_error = exc.strerror or str(exc)
             log.debug("closed %s: %d records, %d bytes", self.path, self.records, self.bytes_written)
 
     def __enter__(self) -> CaptureWriter:

@@ -73,6 +73,9 @@ class RecordStats:
         ports: one :class:`PortRecordStats` per configured port.
         records: records written.
         device_ids: port index -> DeviceID of configured Xbus ports.
+        write_errors: failed writes to the capture (disk full, I/O error); recording goes on.
+        records_lost: records that could not be written because of them.
+        last_write_error: the last such error (e.g. "No space left on device"), or None.
     """
 
     path: Path
@@ -80,6 +83,9 @@ class RecordStats:
     ports: list[PortRecordStats]
     records: int
     device_ids: dict[int, int]
+    write_errors: int = 0
+    records_lost: int = 0
+    last_write_error: str | None = None
 
 
 class _Counter:
@@ -116,6 +122,8 @@ class Recorder:
             conversation.
         backoff_min_s, backoff_max_s: reconnect back-off, s.
         low_latency: ask for low-latency mode on each port.
+        flush_s: the capture is flushed and fsynced at least this often, s (a crash or kill -9
+            loses at most this much plus the read latency).
     """
 
     def __init__(
@@ -129,8 +137,10 @@ class Recorder:
         backoff_min_s: float = 0.5,
         backoff_max_s: float = 10.0,
         low_latency: bool = True,
+        flush_s: float = 0.5,
     ) -> None:
         self.config = config
+        self.flush_s = float(flush_s)
         self.out = Path(out)
         if self.out.exists():
             raise RecordingError(f"{self.out}: file exists; captures are never overwritten, "
@@ -196,8 +206,10 @@ class Recorder:
                                          st.disconnects + self.config_failures[i], st))
         with self._lock:
             ids = dict(self.device_ids)
+        w = self._writer
         return RecordStats(self.out, time.monotonic() - self._t0 if self._t0 else 0.0, ports,
-                           self._writer.records if self._writer else 0, ids)
+                           w.records if w else 0, ids, w.write_errors if w else 0,
+                           w.records_lost if w else 0, w.last_write_error if w else None)
 
     def run(
         self,
@@ -221,7 +233,7 @@ class Recorder:
                 log.warning("recording without %s (not connected yet; retried in the background)",
                             ", ".join(missing))
             ports, extra = self._manifest()
-            self._writer = CaptureWriter(self.out, ports, extra)
+            self._writer = CaptureWriter(self.out, ports, extra, flush_s=self.flush_s)
             end = None if duration_s is None else self._t0 + duration_s
             next_progress = time.monotonic()
             while not stop.is_set() and (end is None or time.monotonic() < end):

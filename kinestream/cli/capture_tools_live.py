@@ -50,6 +50,9 @@ def format_record_line(st: RecordStats) -> Text:
         line.append("  ")
         errors += p.errors + (1 if p.dropped_bytes else 0)
     line.append(f"errors {errors}", style="yellow" if errors else "")
+    if st.write_errors:
+        line.append(f"  WRITE FAILED x{st.write_errors}: {st.last_write_error} "
+                    f"({st.records_lost} records lost)", style="bold red")
     return line
 
 
@@ -109,6 +112,9 @@ def register(app: typer.Typer) -> None:
         samples = sum(p.samples for p in final.ports)
         typer.echo(f"wrote {final.path}: {final.records} records, "
                    f"{_mb(sum(p.bytes for p in final.ports))}, {samples} samples in {final.elapsed_s:.1f} s")
+        if final.write_errors:
+            typer.echo(f"warning: {final.write_errors} writes to {final.path} failed "
+                       f"({final.last_write_error}); {final.records_lost} records are missing", err=True)
 
     @app.command()
     def replay(

@@ -144,32 +144,43 @@ def test_imu_missing_from_the_start(tmp_path):
         _assert_intact(seg, res.samples[seg])
 
 
-def _unplug_case(tmp_path, outage_s: float):
+def _unplug_case(tmp_path, outage_s: float, reboot: bool = False):
+    """thigh_r unplugged at 2 s for ``outage_s``; with ``reboot`` the device comes back with its
+    counter and clock restarted (a power cycle that re-enumerates the USB port)."""
     seconds = outage_s + 6.0
-    capture = write_capture(tmp_path / "c.kcap", seconds)
+    back = int((2.0 + outage_s) * RATE)
+    faults = [Fault("thigh_r", "reboot", at=back)] if reboot else []
+    capture = write_capture(tmp_path / "c.kcap", seconds, faults)
     res = replay_and_record(capture, tmp_path, speed=1.0, timeout_s=seconds + 30,
                             unplug=[Unplug("thigh_r", at_s=2.0, duration_s=outage_s)])
     port = res.record.ports[SEGMENTS.index("thigh_r")]
     assert port.port.disconnects == 1 and port.port.connects == 2 and port.errors == 1
+    # The host ran the whole configuration conversation again on the new port (same bytes twice).
+    host_bytes = {name: st.host_bytes for name, st in res.replay.items()}
+    assert host_bytes["thigh_r"] == 2 * host_bytes["pelvis"] > 0
     assert res.replay["thigh_r"].unplugs == 1 and res.replay["thigh_r"].opens == 2
     got = _indices(res.samples["thigh_r"])
     _assert_intact("thigh_r", res.samples["thigh_r"])
     # Before the unplug everything arrived; after it the stream resumed within the back-off (0.5 s)
     # plus the conversation, and ran to the end.
     lost = [n for n in range(int(seconds * RATE)) if n not in set(got)]
-    assert lost and lost[0] >= 2.0 * RATE - 2
+    assert lost and lost[0] >= 2.0 * RATE - 2 and got[-1] == int(seconds * RATE) - 1
     assert outage_s * RATE <= len(lost) <= (outage_s + 1.5) * RATE
     assert lost == list(range(lost[0], lost[-1] + 1))  # one hole, the outage
     st = res.stats["thigh_r"]
-    assert st["gap_events"] == 1 and st["counter_gaps"] == len(lost)
+    if reboot:
+        assert st["clock_jumps"] == 1 and st["counter_gaps"] == 0
+        assert _host_time_offset(res, "thigh_r", lost[-1]) < 0.02
+    else:
+        assert st["gap_events"] == 1 and st["counter_gaps"] == len(lost) and st["clock_jumps"] == 0
     for seg in SEGMENTS:
         if seg != "thigh_r":
             assert _indices(res.samples[seg]) == list(range(int(seconds * RATE))), seg
     return res
 
 
-def test_port_unplugged_and_replugged(tmp_path):
-    _unplug_case(tmp_path, 2.0)
+def test_device_rebooted_with_port_reenumeration_is_configured_again(tmp_path):
+    _unplug_case(tmp_path, 2.0, reboot=True)
 
 
 @pytest.mark.slow
