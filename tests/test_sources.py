@@ -12,7 +12,7 @@ from kinestream.conventions import SEGMENTS
 from kinestream.drivers.khub import cobs_decode
 from kinestream.drivers.xbus import MID_MTDATA2, XbusParser
 from kinestream.errors import RecordingError
-from kinestream.sources import CaptureSource, load_recording, open_recording
+from kinestream.sources import CaptureSource, SegmentData, load_recording, open_recording
 
 ERROR_KEYS = ("dropped_bytes", "bad_checksums", "counter_gaps", "duplicates", "invalid", "clock_jumps")
 
@@ -154,3 +154,47 @@ def test_synthetic_capture_roundtrip(tmp_path, protocol):
     for seg, st in src.stats.items():
         assert st["samples"] == 1200, seg
         assert all(st[k] == 0 for k in ERROR_KEYS), seg
+
+
+def _gyro_vs_truth_lags_ms(seg: SegmentData, t_truth, rate_truth, windows):
+    """Lag (ms) between a segment's gyro (projected on its best axis) and a truth angle rate, per
+    15 s window, from the cross-correlation peak on a 0.5 ms grid refined by a parabola."""
+    x_at_truth = np.stack([np.interp(t_truth, seg.t_s, seg.gyr_rad_s[:, k]) for k in range(3)], axis=1)
+    axis, *_ = np.linalg.lstsq(x_at_truth, rate_truth, rcond=None)
+    step, n_lag = 0.0005, 60
+    out = []
+    for t0 in windows:
+        grid = np.arange(t0, t0 + 15.0, step)
+        a = np.interp(grid, seg.t_s, seg.gyr_rad_s @ axis)
+        b = np.interp(grid, t_truth, rate_truth)
+        a, b = a - a.mean(), b - b.mean()
+        core = a[n_lag:-n_lag]
+        cc = np.array([np.dot(core, b[n_lag + k : len(b) - n_lag + k]) for k in range(-n_lag, n_lag + 1)])
+        i = int(np.argmax(cc))
+        frac = 0.0
+        if 0 < i < len(cc) - 1:
+            frac = 0.5 * (cc[i - 1] - cc[i + 1]) / (cc[i - 1] - 2 * cc[i] + cc[i + 1])
+        out.append((i - n_lag + frac) * step * 1e3)
+    return np.array(out)
+
+
+def _lag_trend_ppm(windows, lags_ms):
+    return float(np.polyfit(np.asarray(windows) + 7.5, lags_ms, 1)[0] * 1e3)  # ms/s -> ppm
+
+
+def test_aligned_thigh_time_follows_the_truth_clock(recordings_dir):
+    """truth.csv is on the pelvis clock. thigh_l of s01 runs ~100 ppm off the pelvis clock (10 ms over
+    the recording); after alignment the lag between its gyro and the true hip flexion rate must not
+    trend. The same data on the unaligned device clock must show the trend (the check can fail)."""
+    folder = recordings_dir / "s01-treadmill"
+    rec = _load(folder / "recording.kcap")
+    truth = np.genfromtxt(folder / "truth.csv", delimiter=",", names=True)
+    t = truth["time_s"]
+    rate = np.gradient(np.radians(truth["hip_flexion_l"]), t)
+    d = rec.segments["thigh_l"]
+    windows = (5.0, 25.0, 45.0, 65.0, 85.0, 100.0)
+    lags = _gyro_vs_truth_lags_ms(d, t, rate, windows)
+    assert abs(_lag_trend_ppm(windows, lags)) < 35.0, lags
+    assert np.all(np.abs(lags) < 20.0), lags
+    raw = SegmentData(d.t_s[0] + d.t_device_s - d.t_device_s[0], d.acc_m_s2, d.gyr_rad_s, d.flags, d.seq)
+    assert abs(_lag_trend_ppm(windows, _gyro_vs_truth_lags_ms(raw, t, rate, windows))) > 60.0
