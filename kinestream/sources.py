@@ -439,4 +439,6 @@ def inspect_recording(path: str | os.PathLike, segment_map: dict[str, str] | Non
         out["ports"] = src.reader.ports
         out["truncated_bytes"] = src.truncated_bytes
         out["unknown_port_records"] = src.unknown_port_records
+    elif isinstance(src, ArraySource):
+        out["format"] = src.recording.meta.get("format")
     return out

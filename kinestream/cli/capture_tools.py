@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 
+from kinestream.errors import ConfigError
 from kinestream.sources import inspect_recording
 
 _COLUMNS = (
@@ -63,17 +64,30 @@ def _json_safe(obj):
     return obj
 
 
+def _parse_map(items: list[str]) -> dict[str, str] | None:
+    out = {}
+    for item in items:
+        key, sep, seg = item.partition("=")
+        if not sep or not key.strip() or not seg.strip():
+            raise ConfigError(f"--map {item!r}: expected KEY=SEGMENT, e.g. --map 00B421AF=shank_r")
+        out[key.strip()] = seg.strip()
+    return out or None
+
+
 def register(app: typer.Typer) -> None:
     @app.command()
     def inspect(
         path: Path = typer.Argument(..., help="A .kcap capture, APDM .h5 file or MT Manager export."),
         as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
+        mapping: list[str] = typer.Option(
+            None, "--map", help="KEY=SEGMENT: device id, sensor label or file stem -> segment (repeatable)."
+        ),
     ) -> None:
         """Per segment: samples, rate, duration, first/last time, link errors, clock drift and offset.
 
         Example: kinestream inspect ../shared/recordings/s01-home/recording.kcap --json
         """
-        summary = inspect_recording(path)
+        summary = inspect_recording(path, segment_map=_parse_map(mapping or []))
         if as_json:
             typer.echo(json.dumps(_json_safe(summary), indent=1))
         else:

@@ -53,3 +53,15 @@ def test_inspect_bad_file_is_one_line_error(tmp_path):
     res = CliRunner().invoke(app, ["inspect", str(bad)])
     assert res.exit_code != 0
     assert "wrong magic" in str(res.exception)
+
+
+def test_inspect_mt_manager_export_with_map(shared_dir):
+    folder = shared_dir / "realdata" / "opensense_example" / "xsens_2imu_031"
+    args = ["inspect", str(folder), "--json", "--map", "00B421AF=shank_r", "--map", "00B4227B=thigh_r"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["format"] == "mtmanager-text"
+    assert {k: v["samples"] for k, v in out["segments"].items()} == {"thigh_r": 3369, "shank_r": 3369}
+    bad = CliRunner().invoke(app, ["inspect", str(folder), "--map", "nonsense"])
+    assert bad.exit_code != 0 and "KEY=SEGMENT" in str(bad.exception)
