@@ -593,7 +593,10 @@ class BoxPublisher:
         self._slots: dict[str, tuple[str, Any]] = {}
         self._slot_lock = threading.Lock()
         self._state_lock = threading.Lock()
-        self._wake = threading.Event()
+        # wake-up signal for the worker: a lock held while there is nothing to do; releasing it is
+        # far cheaper for the caller than threading.Event.set (no condition variable)
+        self._wake = threading.Lock()
+        self._wake.acquire()
         self._stop = False
         self._worker: threading.Thread | None = None
         self._seq = {"refined": 0, "live": 0}
@@ -662,7 +665,7 @@ class BoxPublisher:
         """Send what is queued (up to ``flush_timeout_s``), withdraw the token, close the session."""
         if self._worker is not None:
             self._stop = True
-            self._wake.set()
+            self._signal()
             self._worker.join(flush_timeout_s)
             self._worker = None
         for entity in (self._token, self._queryable, *self._publishers.values()):
@@ -697,7 +700,7 @@ class BoxPublisher:
         if len(self._queue) >= self._cap:  # the bounded deque discards the oldest on append
             self._dropped += 1
         self._queue.append((stage, a, self._seq[stage], utc))
-        self._wake.set()
+        self._signal()
 
     def publish_imu_status(self, segment: str, status: Mapping[str, Any]) -> None:
         """Queue an IMU status (``connected``, ``rate_hz``, ``errors``, ...); newest per segment wins."""
@@ -731,17 +734,22 @@ class BoxPublisher:
             self._warned.add(tag)
             log.warning(msg, *args)
 
+    def _signal(self) -> None:
+        try:
+            self._wake.release()
+        except RuntimeError:  # already released: the worker has a wake-up pending
+            pass
+
     def _put_slot(self, name: str, item: tuple[str, Any]) -> None:
         with self._slot_lock:
             if name in self._slots:
                 self._superseded += 1
             self._slots[name] = item
-        self._wake.set()
+        self._signal()
 
     def _run(self) -> None:
         while True:
-            self._wake.wait(0.5)
-            self._wake.clear()
+            self._wake.acquire(timeout=0.5)
             while self._queue:
                 try:
                     self._send_angles(*self._queue.popleft())

@@ -111,8 +111,9 @@ def main(argv: list[str]) -> int:
             for _ in range(args.count):
                 next_t += period
                 time.sleep(max(0.0, next_t - time.monotonic()))
+                a = JointAngles(t_s=time.monotonic(), angles_deg=ang, stage="live")
                 t0 = time.monotonic()
-                pub.publish_angles(JointAngles(t_s=t0, angles_deg=ang, stage="live"))
+                pub.publish_angles(a)
                 calls.append(time.monotonic() - t0)
             out, _ = sub.communicate(timeout=30)
             stats = pub.stats
