@@ -1,0 +1,731 @@
+"""Fixed-lag streaming estimation on the body model: live and refined angles from one smoother.
+
+Input is the common sample grid (one step per pelvis sample: all seven IMUs resampled to the pelvis
+time, their raw specific force and rate, and the streaming fusion orientation and gyro bias of each
+IMU). Output is :class:`~kinestream.records.JointAngles` in two stages:
+
+* **live**: for every ``live_every``-th grid step, as soon as the step arrives: the fused
+  orientation of each IMU carried by that IMU's newest keyframe correction
+  ``D = R_smoothed(k) R_fused(k)^T`` (a nav-side rotation), so the latency is the grid and fusion
+  latency only, never a smoother update;
+* **refined**: every grid step once its keyframes leave the fixed-lag window: the corrections of the
+  two bracketing keyframes, as estimated by the smoother just before they are marginalised, are
+  interpolated on SO(3) (same rule as the offline solve's ``interpolate_orientations``).
+
+Phases (:class:`~kinestream.records.CalibrationState`):
+
+1. **warm-up** (state ``none``, no angles): ``init_s`` (with known statics) or ``selfcal_s``
+   (self-calibration) seconds are buffered, then :func:`kinestream.estimator.init.initialise` aligns
+   the IMU headings and, without known statics, identifies the IMU→joint vectors and hinge axes in
+   batch from that buffer.
+2. **streaming**: a GTSAM ``IncrementalFixedLagSmoother`` (iSAM2 with marginalisation) runs on
+   keyframes (one per ``samples_per_keyframe`` grid steps) with the estimator's builders
+   (:func:`~kinestream.estimator.bodymodel.add_imu_factor`,
+   :func:`~kinestream.estimator.bodymodel.add_keyframe_factors`,
+   :func:`~kinestream.estimator.bodymodel.add_static_factors`,
+   :func:`~kinestream.estimator.bodymodel.add_gauge`).
+   The static variables (vectors, axes, biases) get the newest timestamp on every update, so they are
+   never marginalised; the buffered warm-up keyframes are fed first, so the refined stream covers
+   the warm-up too. State ``provisional`` after a self-calibration, ``calibrated`` with known statics
+   or once a self-calibration has streamed ``converge_s`` seconds.
+3. **re-anchoring**: every ``reanchor_s`` seconds (and after a numerical failure) the smoother is
+   restarted from its current estimate: statics with priors at their current values (so they adapt
+   slowly instead of freezing as marginal information piles up), every IMU pose of the newest
+   keyframe with a prior (relative headings kept) and the pelvis pose as the gauge. Memory and
+   window size stay bounded however long it runs.
+
+Why iSAM2 (IncrementalFixedLagSmoother) and not the batch fixed-lag smoother: each keyframe adds
+~19 Python ``CustomFactor`` s; the batch smoother relinearises the whole window (≈ 19 × window
+keyframes factors) on every update, iSAM2 only the new factors and the variables whose linearisation
+point moved more than ``relinearize_threshold``. Measured figures are printed by
+``python -m kinestream.bench pipeline``.
+
+Quality: ``std_deg`` is the marginal standard deviation of each angle from the joint marginal
+covariance of the proximal and distal IMU rotations (GTSAM ``Marginals`` on the smoother's window,
+recomputed every ``quality_every_s``), mapped through the Jacobian of the X-Y-Z decomposition.
+``observable`` is False for the rotation and adduction DOFs of a hip or ankle while the relative
+angular velocity over the last ``observability_s`` is nearly single-axis (its second singular value
+below ``observability_ratio`` of the first): with 1-DOF motion a ball joint's axial rotation is not
+identified (paper §2). Everything is False before the first calibration.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from kinestream.conventions import GRAVITY, JOINTS, SEGMENTS, joint_angles_rad, joint_slice
+from kinestream.estimator import frames, init
+from kinestream.estimator import keys as K
+from kinestream.estimator.bodymodel import (
+    ModelOptions,
+    StaticPriors,
+    WindowData,
+    add_gauge,
+    add_imu_factor,
+    add_keyframe_factors,
+    add_static_factors,
+    chain_positions,
+    used_axes,
+)
+from kinestream.estimator.noise import diag, iso, preintegration_params
+from kinestream.estimator.solve import Statics
+from kinestream.records import CalibrationState, JointAngles
+
+log = logging.getLogger(__name__)
+
+_NSEG = len(SEGMENTS)
+_SEG_INDEX = {s: i for i, s in enumerate(SEGMENTS)}
+
+
+@dataclass(frozen=True)
+class StreamingOptions:
+    """Settings of the streaming estimator (times in s on the output time base).
+
+    Attributes:
+        samples_per_keyframe: grid steps per keyframe (200 Hz: 20 → 10 keyframes/s).
+        lag_s: fixed-lag window; refined angles leave it about ``lag_s`` after their time.
+        init_s: warm-up buffer when vectors and axes are known (heading alignment only).
+        selfcal_s: warm-up buffer for a self-calibration (batch identification of vectors and axes).
+        converge_s: streaming time after which a self-calibration counts as ``calibrated``.
+        reanchor_s: restart period of the smoother (bounded information on the statics).
+        live_every: one live output every this many grid steps.
+        relinearize_threshold: iSAM2 relinearisation threshold (tangent-space units).
+        relinearize_skip: iSAM2 relinearisation check every this many updates.
+        extra_iterations: additional iSAM2 updates (no new factors) per keyframe.
+        quality_every_s: period of the marginal-covariance computation.
+        observability_s: window of the observability test.
+        observability_ratio: second/first singular value below which a hip/ankle is called 1-DOF.
+        pose_prior_tilt_sigma / pose_prior_heading_sigma: re-anchor priors on IMU rotations, rad.
+        pose_prior_position_sigma: re-anchor prior on IMU positions, m.
+        velocity_prior_sigma: re-anchor prior on IMU velocities, m/s.
+        velocity_gauge_sigma: per-keyframe zero-mean prior on the pelvis velocity, m/s (weak; keeps
+            the common-velocity gauge conditioned over a long run).
+        model: graph structure and noise (shared with the offline solve).
+    """
+
+    samples_per_keyframe: int = 20
+    lag_s: float = 2.0
+    init_s: float = 8.0
+    selfcal_s: float = 30.0
+    converge_s: float = 120.0
+    reanchor_s: float = 120.0
+    live_every: int = 2
+    relinearize_threshold: float = 0.05
+    relinearize_skip: int = 1
+    extra_iterations: int = 0
+    quality_every_s: float = 2.0
+    observability_s: float = 2.0
+    observability_ratio: float = 0.25
+    pose_prior_tilt_sigma: float = 0.02
+    pose_prior_heading_sigma: float = 0.02
+    pose_prior_position_sigma: float = 0.02
+    velocity_prior_sigma: float = 0.3
+    velocity_gauge_sigma: float = 2.0
+    model: ModelOptions = field(default_factory=ModelOptions)
+
+
+@dataclass
+class GridStep:
+    """One step of the common grid (all seven IMUs at one pelvis sample time).
+
+    Attributes:
+        t_s: output time, s.
+        acc: (7, 3) specific force, IMU frames, m/s² (SEGMENTS order).
+        gyr: (7, 3) raw angular rate, IMU frames, rad/s.
+        R_fused: (7, 3, 3) streaming fusion orientation IMU→nav (heading arbitrary per IMU).
+        gyr_bias: (7, 3) fusion gyro bias, rad/s.
+        arrival_s: monotonic time the step became available (for latency figures), s.
+    """
+
+    t_s: float
+    acc: np.ndarray
+    gyr: np.ndarray
+    R_fused: np.ndarray
+    gyr_bias: np.ndarray
+    arrival_s: float = math.nan
+
+
+# ------------------------------------------------------------------------------------ angle helpers
+def _probe_signs() -> np.ndarray:
+    """Sign of (a, b, c) per joint, read from the shared conventions (never restated here)."""
+    out = np.zeros((len(JOINTS), 3))
+    I3 = np.eye(3)
+    for j, joint in enumerate(JOINTS):
+        for d, ax in enumerate("xyz"):
+            R = Rotation.from_euler(ax.upper(), 0.1).as_matrix()
+            out[j, d] = np.sign(joint_angles_rad(I3, R, joint)[d])
+    return out
+
+
+_SIGNS = _probe_signs()
+_PROX = np.array([_SEG_INDEX[j.proximal] for j in JOINTS])
+_DIST = np.array([_SEG_INDEX[j.distal] for j in JOINTS])
+
+
+def angles_deg(R_seg: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """(N, 18) joint angles, degrees, conventions.md order and signs.
+
+    Args:
+        R_seg: (N, 7, 3, 3) IMU→nav orientations, SEGMENTS order.
+        M: (7, 3, 3) anatomical frame of each segment in its IMU frame (columns x, y, z).
+    """
+    A = R_seg @ M[None]  # anatomical → nav
+    rel = np.swapaxes(A[:, _PROX], -1, -2) @ A[:, _DIST]  # (N, 6, 3, 3)
+    n = rel.shape[0]
+    abc = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_euler("XYZ").reshape(n, len(JOINTS), 3)
+    out = np.empty((n, 18))
+    for j, joint in enumerate(JOINTS):
+        out[:, joint_slice(joint)] = np.degrees(abc[:, j] * _SIGNS[j])
+    return out
+
+
+def _euler_rate_inverse(abc: np.ndarray) -> np.ndarray:
+    """(3, 3) map from a body-frame (distal) small rotation to (da, db, dc) of R = Rx(a)Ry(b)Rz(c)."""
+    _, b, c = abc
+    Rz = Rotation.from_euler("Z", c).as_matrix()
+    Ry = Rotation.from_euler("Y", b).as_matrix()
+    cols = np.column_stack([Rz.T @ Ry.T @ np.array([1.0, 0, 0]), Rz.T @ np.array([0, 1.0, 0]),
+                            np.array([0, 0, 1.0])])
+    return np.linalg.pinv(cols)
+
+
+def _rel_correction(D_a: np.ndarray, D_b: np.ndarray, t_a: float, t_b: float, t: np.ndarray) -> np.ndarray:
+    """(len(t), 7, 3, 3) corrections slerped between keyframe corrections D_a (t_a) and D_b (t_b)."""
+    if t_b <= t_a:
+        return np.broadcast_to(D_b, (len(t), _NSEG, 3, 3)).copy()
+    out = np.empty((len(t), _NSEG, 3, 3))
+    tt = np.clip(t, t_a, t_b)
+    for s in range(_NSEG):
+        sl = Slerp([t_a, t_b], Rotation.from_matrix(np.stack([D_a[s], D_b[s]])))
+        out[:, s] = sl(tt).as_matrix()
+    return out
+
+
+def _project_so3(R: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(R)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+# ------------------------------------------------------------------------------------ the estimator
+@dataclass
+class _Keyframe:
+    k: int
+    t_s: float
+    step_index: int  # index of the grid step in the step buffer numbering
+    R_fused: np.ndarray  # (7, 3, 3)
+    D: np.ndarray | None = None  # (7, 3, 3) latest correction estimate
+
+
+class StreamingEstimator:
+    """Warm-up, then a fixed-lag iSAM2 smoother on keyframes; emits live and refined angles.
+
+    Args:
+        opts: :class:`StreamingOptions`.
+        statics: known vectors/axes/pelvis up (from a calibration file or persisted state); None
+            to self-calibrate.
+        statics_state: calibration state to report for known statics (``calibrated`` for a
+            calibration file, the persisted state when resuming).
+        foot_M: optional persisted foot anatomical frames (segment -> (3, 3)); otherwise they are
+            taken from the warm-up's mean ankle pose (as the offline solve does per window).
+
+    Call :meth:`push` with each :class:`GridStep` in time order; it returns the angles that became
+    ready. Call :meth:`finish` at the end of the data to flush the refined stream.
+    """
+
+    def __init__(self, opts: StreamingOptions | None = None, statics: Statics | None = None,
+                 statics_state: CalibrationState = CalibrationState.CALIBRATED,
+                 foot_M: dict[str, np.ndarray] | None = None) -> None:
+        self.opts = opts if opts is not None else StreamingOptions()
+        self.known = statics
+        self.state = CalibrationState.NONE
+        self._known_state = statics_state
+        self._foot_M = foot_M
+        self._warm: list[GridStep] = []
+        self._steps: collections.deque[GridStep] = collections.deque()  # not yet refined
+        self._step_count = 0
+        self._kfs: collections.deque[_Keyframe] = collections.deque()  # in the smoother window
+        self._last_refined_kf: _Keyframe | None = None
+        self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
+        self._pparams = preintegration_params(self.opts.model.noise, GRAVITY)
+        self._k = -1
+        self._anchor_t = math.nan
+        self._stream_t0 = math.nan
+        self._last_quality_t = -math.inf
+        self._std_deg = np.full(18, np.nan)
+        self._M: np.ndarray | None = None
+        self._statics: Statics | None = None
+        self._bias = np.zeros((_NSEG, 3))
+        self._acc_bias = np.zeros((_NSEG, 3))
+        self._D_live = np.broadcast_to(np.eye(3), (_NSEG, 3, 3)).copy()
+        self._relw: collections.deque[np.ndarray] = collections.deque()
+        self._observable = np.zeros(18, dtype=bool)
+        self._pending_pos: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.updates = 0
+        self.restarts = 0
+        self.failures = 0
+        self.warmup_runtime_s = math.nan
+
+    # ----------------------------------------------------------------------------- public
+    @property
+    def statics(self) -> Statics | None:
+        """Current static estimates (None before the warm-up ends)."""
+        return self._statics
+
+    @property
+    def foot_frames(self) -> dict[str, np.ndarray] | None:
+        """Foot anatomical frames in the foot IMU frames (None before the warm-up ends)."""
+        return self._foot_M
+
+    @property
+    def window_keyframes(self) -> int:
+        """Keyframes currently in the smoother window."""
+        return len(self._kfs)
+
+    @property
+    def buffered_steps(self) -> int:
+        """Grid steps held (warm-up buffer plus steps waiting to be refined)."""
+        return len(self._warm) + len(self._steps)
+
+    def push(self, step: GridStep) -> list[JointAngles]:
+        """Consume one grid step; returns the live and refined angles that became ready."""
+        if self._smoother is None:
+            self._warm.append(step)
+            need = self.opts.init_s if self.known is not None else self.opts.selfcal_s
+            if step.t_s - self._warm[0].t_s < need:
+                return []
+            return self._start()
+        return self._stream(step)
+
+    def finish(self) -> list[JointAngles]:
+        """End of data: the remaining window is emitted as refined angles."""
+        out: list[JointAngles] = []
+        if self._smoother is None:
+            if len(self._warm) < 4 * self.opts.samples_per_keyframe:
+                log.warning("stream ended during the warm-up (%d steps): no angles", len(self._warm))
+                return out
+            out += self._start()
+        while self._kfs:
+            kf = self._kfs[0]
+            self._read_estimate(kf)
+            out += self._refine_up_to(kf)
+            self._kfs.popleft()
+        # steps after the last keyframe: hold the last correction
+        if self._steps and self._last_refined_kf is not None:
+            steps = list(self._steps)
+            self._steps.clear()
+            out += self._refined_angles(steps, self._last_refined_kf.D, self._last_refined_kf.D,
+                                        self._last_refined_kf.t_s, self._last_refined_kf.t_s)
+        return out
+
+    def statics_doc(self) -> dict:
+        """JSON-able snapshot of the static state (for persistence)."""
+        st = self._statics
+        if st is None:
+            return {}
+        return {
+            "schema": "kinestream-streaming-state/1",
+            "state": self.state.value,
+            "vectors_m": {k: np.asarray(v).tolist() for k, v in st.vectors.items()},
+            "axes": {k: np.asarray(v).tolist() for k, v in st.axes.items()},
+            "pelvis_up": np.asarray(st.pelvis_up).tolist(),
+            "gyr_bias_rad_s": {k: np.asarray(v).tolist() for k, v in st.gyr_bias.items()},
+            "acc_bias_m_s2": {k: np.asarray(v).tolist() for k, v in st.acc_bias.items()},
+            "foot_frames": {k: np.asarray(v).tolist() for k, v in (self._foot_M or {}).items()},
+        }
+
+    # ----------------------------------------------------------------------------- warm-up
+    def _start(self) -> list[JointAngles]:
+        import time
+
+        t0 = time.perf_counter()
+        warm = self._warm
+        self._warm = []
+        t = np.array([s.t_s for s in warm])
+        acc = {seg: np.stack([s.acc[i] for s in warm]) for i, seg in enumerate(SEGMENTS)}
+        gyr = {seg: np.stack([s.gyr[i] for s in warm]) for i, seg in enumerate(SEGMENTS)}
+        Rf = {seg: np.stack([s.R_fused[i] for s in warm]) for i, seg in enumerate(SEGMENTS)}
+        bias = {seg: np.median(np.stack([s.gyr_bias[i] for s in warm]), axis=0)
+                for i, seg in enumerate(SEGMENTS)}
+        gyr_c = {seg: gyr[seg] - bias[seg] for seg in SEGMENTS}
+        rate = 1.0 / float(np.median(np.diff(t)))
+        known = self.known
+        bi = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors,
+                             None if known is None else known.axes)
+        pelvis_up = frames.mean_up(acc["pelvis"]) if known is None or known.pelvis_up is None else \
+            np.asarray(known.pelvis_up, float)
+        nz = self.opts.model.noise
+        if known is None:
+            vsig = {n: nz.vector_prior_sigma for n in bi.vectors}
+            asig = {n: nz.axis_prior_sigma for n in bi.axes}
+            self.state = CalibrationState.PROVISIONAL
+        else:
+            vsig = {n: nz.vector_prior_sigma_calibrated for n in bi.vectors}
+            asig = {n: nz.axis_prior_sigma_calibrated for n in bi.axes}
+            self.state = CalibrationState(self._known_state)
+        for i, seg in enumerate(SEGMENTS):
+            self._bias[i] = bias[seg]
+            if known is not None and seg in known.acc_bias:
+                self._acc_bias[i] = known.acc_bias[seg]
+        self._statics = Statics({n: np.asarray(v, float) for n, v in bi.vectors.items()},
+                                {n: np.asarray(v, float) for n, v in bi.axes.items()}, pelvis_up,
+                                dict(bias), {s: self._acc_bias[i] for i, s in enumerate(SEGMENTS)})
+        self._priors = StaticPriors(dict(self._statics.vectors), dict(self._statics.axes), vsig, asig)
+        M = frames.static_frames(self._statics.vectors, self._statics.axes, pelvis_up)
+        if self._foot_M is None:
+            self._foot_M = {f"foot_{s}": frames.foot_frame(bi.R[f"shank_{s}"], M[f"shank_{s}"],
+                                                            bi.R[f"foot_{s}"]) for s in ("r", "l")}
+        self._update_M()
+        # heading offsets of the fused orientations at the first warm-up step: initial corrections
+        D0 = np.stack([bi.R[seg][0] @ Rf[seg][0].T for seg in SEGMENTS])
+        self._D_live = np.stack([bi.R[seg][-1] @ Rf[seg][-1].T for seg in SEGMENTS])
+        self.warmup_runtime_s = time.perf_counter() - t0
+        log.info("warm-up over %.1f s of data (%s): %.2f s", t[-1] - t[0], self.state.value,
+                 self.warmup_runtime_s)
+        self._stream_t0 = warm[-1].t_s
+        # replay the buffered warm-up steps through the smoother, with per-step heading offsets
+        out: list[JointAngles] = []
+        self._warm_D = {id(s): np.stack([bi.R[seg][j] @ Rf[seg][j].T for seg in SEGMENTS])
+                        for j, s in enumerate(warm) if j % self.opts.samples_per_keyframe == 0}
+        self._D_init = D0
+        for s in warm:
+            out += self._stream(s)
+        self._warm_D = {}
+        return out
+
+    def _update_M(self) -> None:
+        st = self._statics
+        M = frames.static_frames(st.vectors, st.axes, st.pelvis_up)
+        M.update(self._foot_M)
+        self._M = np.stack([M[s] for s in SEGMENTS])
+
+    # ----------------------------------------------------------------------------- streaming
+    def _stream(self, step: GridStep) -> list[JointAngles]:
+        out: list[JointAngles] = []
+        self._steps.append(step)
+        idx = self._step_count
+        self._step_count += 1
+        self._push_relw(step)
+        if idx % self.opts.samples_per_keyframe == 0:
+            out += self._keyframe(step, idx)
+        if idx % self.opts.live_every == 0:
+            R = self._D_live @ step.R_fused
+            a = angles_deg(R[None], self._M)[0]
+            out.append(JointAngles(step.t_s, a, self._std_deg.copy(), self._observable.copy(), "live",
+                                   self.state))
+        return out
+
+    def _push_relw(self, step: GridStep) -> None:
+        """Relative angular velocity of each joint (distal IMU frame), for the observability test."""
+        w = step.gyr - step.gyr_bias
+        R = step.R_fused
+        rel = np.empty((len(JOINTS), 3))
+        for j in range(len(JOINTS)):
+            p, d = _PROX[j], _DIST[j]
+            rel[j] = w[d] - R[d].T @ R[p] @ w[p]
+        self._relw.append(rel)
+        keep = int(self.opts.observability_s * 200.0 / max(1, self.opts.live_every))
+        while len(self._relw) > keep:
+            self._relw.popleft()
+
+    def _observability(self) -> np.ndarray:
+        obs = np.ones(18, dtype=bool)
+        if self.state == CalibrationState.NONE or len(self._relw) < 10:
+            return np.zeros(18, dtype=bool)
+        W = np.stack(self._relw)  # (n, 6, 3)
+        for j, joint in enumerate(JOINTS):
+            if joint.name == "knee":
+                continue
+            s = np.linalg.svd(W[:, j], compute_uv=False)
+            if s[0] <= 0 or s[1] / s[0] < self.opts.observability_ratio:
+                sl = joint_slice(joint)
+                obs[sl.start + 1] = False
+                obs[sl.start + 2] = False
+        return obs
+
+    def _new_smoother(self) -> None:
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.opts.relinearize_threshold)
+        p.relinearizeSkip = self.opts.relinearize_skip
+        self._smoother = gtsam.IncrementalFixedLagSmoother(self.opts.lag_s, p)
+
+    def _static_keys(self) -> list[int]:
+        keys = [K.vector(n) for n in K.VECTORS]
+        keys += [K.axis(n) for n in used_axes(self.opts.model)]
+        keys += [K.bias(s) for s in SEGMENTS]
+        return keys
+
+    def _keyframe(self, step: GridStep, idx: int) -> list[JointAngles]:
+        out: list[JointAngles] = []
+        self._k += 1
+        k = self._k
+        kf = _Keyframe(k, step.t_s, idx, step.R_fused.copy())
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        first = self._smoother is None or (k > 0 and not self._kfs)
+        if self._smoother is None:
+            self._new_smoother()
+            self._anchor_t = step.t_s
+        # initial guess: previous correction applied to the fused orientation
+        D = self._warm_D.get(id(step)) if self._warm_D else None
+        if D is None:
+            D = self._kfs[-1].D if self._kfs else self._D_init
+        R0 = np.stack([_project_so3(D[i] @ step.R_fused[i]) for i in range(_NSEG)])
+        vecs = self._statics.vectors
+        pos = chain_positions({s: R0[i][None] for i, s in enumerate(SEGMENTS)}, vecs)
+        prev = self._kfs[-1] if self._kfs else None
+        if prev is not None and k - 1 in self._pending_pos:
+            p_prev, v_prev = self._pending_pos[k - 1]
+            shift = p_prev[0] + v_prev[0] * (step.t_s - prev.t_s)
+        else:
+            shift = np.zeros(3)
+            v_prev = np.zeros((_NSEG, 3))
+        for i, seg in enumerate(SEGMENTS):
+            values.insert(K.pose(seg, k), gtsam.Pose3(gtsam.Rot3(R0[i]), pos[seg][0] + shift))
+            values.insert(K.vel(seg, k), np.asarray(v_prev[i], float))
+            values.insert(K.angvel(seg, k), step.gyr[i] - self._bias[i])
+            for key in (K.pose(seg, k), K.vel(seg, k), K.angvel(seg, k)):
+                ts.insert((key, step.t_s))
+        add_keyframe_factors(graph, k, {s: step.gyr[i] for i, s in enumerate(SEGMENTS)}, self.opts.model)
+        # weak prior on the pelvis velocity: the common velocity of all IMUs is a gauge that only the
+        # first keyframe's prior fixes; without it the window becomes ill-conditioned after a while
+        graph.add(gtsam.PriorFactorVector(K.vel("pelvis", k), np.zeros(3), iso(3, self.opts.velocity_gauge_sigma)))
+        if first:
+            self._add_anchor(graph, values, k, v_prev)
+        else:
+            self._add_imu_factors(graph, prev, idx, k)
+        for key in self._static_keys():
+            ts.insert((key, step.t_s))
+        # keyframes about to leave the window: read their final estimate and refine their steps
+        horizon = step.t_s - self.opts.lag_s
+        while self._kfs and self._kfs[0].t_s < horizon:
+            old = self._kfs.popleft()
+            self._read_estimate(old)
+            out += self._refine_up_to(old)
+        try:
+            self._smoother.update(graph, values, ts)
+            for _ in range(self.opts.extra_iterations):
+                self._smoother.update()
+            self.updates += 1
+        except RuntimeError as exc:
+            self.failures += 1
+            log.warning("smoother update failed at %.2f s (%s); re-anchoring", step.t_s, exc)
+            self._kfs.append(kf)
+            kf.D = D.copy()
+            out += self._restart(step)
+            return out
+        self._kfs.append(kf)
+        self._read_estimate(kf)
+        self._D_live = kf.D
+        if step.t_s - self._last_quality_t >= self.opts.quality_every_s:
+            self._last_quality_t = step.t_s
+            self._quality(kf)
+            self._observable = self._observability()
+            self._refresh_statics()
+            if (self.state == CalibrationState.PROVISIONAL and self.known is None
+                    and step.t_s - self._stream_t0 >= self.opts.converge_s):
+                self.state = CalibrationState.CALIBRATED
+                log.info("self-calibration converged at %.1f s", step.t_s)
+        if step.t_s - self._anchor_t >= self.opts.reanchor_s:
+            out += self._restart(step)
+        return out
+
+    def _add_imu_factors(self, graph, prev: _Keyframe, idx: int, k: int) -> None:
+        steps = [s for s in self._steps]  # includes prev keyframe step .. current step
+        i0 = len(steps) - 1 - (idx - prev.step_index)
+        seg_steps = steps[i0:]
+        tt = np.array([s.t_s for s in seg_steps])
+        dts = np.diff(tt)
+        for i, seg in enumerate(SEGMENTS):
+            b = gtsam.imuBias.ConstantBias(self._acc_bias[i], self._bias[i])
+            pim = gtsam.PreintegratedImuMeasurements(self._pparams, b)
+            for s, dt in zip(seg_steps[:-1], dts, strict=True):
+                pim.integrateMeasurement(s.acc[i], s.gyr[i], float(dt))
+            add_imu_factor(graph, seg, prev.k, pim)
+
+    def _add_anchor(self, graph, values, k, v0) -> None:
+        """Statics, biases and priors of a (re)started smoother at keyframe ``k``."""
+        o = self.opts
+        st = self._statics
+        for n, v in st.vectors.items():
+            values.insert(K.vector(n), np.asarray(v, float))
+        for n in used_axes(o.model):
+            values.insert(K.axis(n), gtsam.Unit3(np.asarray(st.axes[n], float)))
+        for i, seg in enumerate(SEGMENTS):
+            values.insert(K.bias(seg), gtsam.imuBias.ConstantBias(self._acc_bias[i], self._bias[i]))
+        data = WindowData(np.zeros(1), {}, {}, {s: self._bias[i] for i, s in enumerate(SEGMENTS)},
+                          {s: self._acc_bias[i] for i, s in enumerate(SEGMENTS)})
+        add_static_factors(graph, self._priors, data, o.model)
+        # every IMU pose and velocity of the anchor keyframe gets a prior: with one keyframe and no
+        # IMU factor yet, tilt and velocity of the distal IMUs are not determined by anything else
+        if k == 0:
+            add_gauge(graph, values.atPose3(K.pose("pelvis", k)), o.model)
+            self._pose_priors(graph, values, k, SEGMENTS[1:])
+            segs_v = SEGMENTS[1:]
+        else:
+            self._pose_priors(graph, values, k, SEGMENTS)
+            segs_v = SEGMENTS
+        for seg in segs_v:
+            i = _SEG_INDEX[seg]
+            graph.add(gtsam.PriorFactorVector(K.vel(seg, k), np.asarray(v0[i], float),
+                                              iso(3, o.velocity_prior_sigma if k else 1.0)))
+
+    def _pose_priors(self, graph, values, k, segs) -> None:
+        o = self.opts
+        from kinestream.estimator.noise import pelvis_gauge_noise
+
+        nz = o.model.noise
+        for seg in segs:
+            pose = values.atPose3(K.pose(seg, k))
+            if seg == "pelvis":
+                noise = pelvis_gauge_noise(nz, pose.rotation().matrix())
+            else:
+                R = pose.rotation().matrix()
+                cov = np.zeros((6, 6))
+                cov[:3, :3] = R.T @ np.diag([o.pose_prior_tilt_sigma ** 2] * 2
+                                            + [o.pose_prior_heading_sigma ** 2]) @ R
+                cov[3:, 3:] = np.eye(3) * o.pose_prior_position_sigma ** 2
+                noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+            graph.add(gtsam.PriorFactorPose3(K.pose(seg, k), pose, noise))
+
+    def _restart(self, step: GridStep) -> list[JointAngles]:
+        """Re-anchor: a fresh smoother whose first keyframe is the next one (see module docstring)."""
+        self.restarts += 1
+        self._refresh_statics()
+        st = self._statics
+        nz = self.opts.model.noise
+        if self.state == CalibrationState.PROVISIONAL:
+            vs, ax = nz.vector_prior_sigma * 0.5, nz.axis_prior_sigma * 0.5
+        else:
+            vs, ax = nz.vector_prior_sigma_calibrated, nz.axis_prior_sigma_calibrated
+        self._priors = StaticPriors(dict(st.vectors), dict(st.axes), {n: vs for n in st.vectors},
+                                    {n: ax for n in st.axes})
+        # emit everything up to the newest keyframe as refined: the old window ends here
+        out_kfs = list(self._kfs)
+        out: list[JointAngles] = []
+        for kf in out_kfs:
+            out += self._refine_up_to(kf)
+        self._kfs.clear()
+        self._new_smoother()
+        self._anchor_t = step.t_s
+        if out_kfs:
+            self._D_init = out_kfs[-1].D
+        return out
+
+    def _read_estimate(self, kf: _Keyframe) -> None:
+        try:
+            D = np.empty((_NSEG, 3, 3))
+            pos = np.empty((_NSEG, 3))
+            vel = np.empty((_NSEG, 3))
+            for i, seg in enumerate(SEGMENTS):
+                pose = self._smoother.calculateEstimatePose3(K.pose(seg, kf.k))
+                D[i] = pose.rotation().matrix() @ kf.R_fused[i].T
+                pos[i] = pose.translation()
+                vel[i] = self._smoother.calculateEstimateVector(K.vel(seg, kf.k))
+        except RuntimeError:
+            return
+        kf.D = D
+        self._pending_pos[kf.k] = (pos, vel)
+        for key in [key for key in self._pending_pos if key < kf.k - 2]:
+            del self._pending_pos[key]
+
+    def _refresh_statics(self) -> None:
+        sm = self._smoother
+        if sm is None:
+            return
+        st = self._statics
+        try:
+            est = sm.calculateEstimate()
+            vecs = {n: np.array(est.atPoint3(K.vector(n))) for n in K.VECTORS}
+            axes = {n: np.array(est.atUnit3(K.axis(n)).point3()) for n in used_axes(self.opts.model)}
+            for i, seg in enumerate(SEGMENTS):
+                b = est.atConstantBias(K.bias(seg))
+                self._bias[i] = b.gyroscope()
+                self._acc_bias[i] = b.accelerometer()
+        except RuntimeError:
+            return
+        st.vectors.update(vecs)
+        st.axes.update(axes)
+        st.gyr_bias.update({s: self._bias[i].copy() for i, s in enumerate(SEGMENTS)})
+        st.acc_bias.update({s: self._acc_bias[i].copy() for i, s in enumerate(SEGMENTS)})
+        self._update_M()
+
+    def _quality(self, kf: _Keyframe) -> None:
+        """Marginal std of the 18 angles at keyframe ``kf`` (joint marginals of the IMU rotations)."""
+        sm = self._smoother
+        try:
+            marg = gtsam.Marginals(sm.getFactors(), sm.calculateEstimate())
+            keys = gtsam.KeyVector([K.pose(s, kf.k) for s in SEGMENTS])
+            cov = marg.jointMarginalCovariance(keys).fullMatrix()
+        except RuntimeError as exc:
+            log.debug("marginals failed: %s", exc)
+            self._std_deg = np.full(18, np.nan)
+            return
+        R = np.stack([_project_so3(kf.D[i] @ kf.R_fused[i]) for i in range(_NSEG)])
+        std = np.full(18, np.nan)
+        a = angles_deg(R[None], self._M)[0]
+        for j, joint in enumerate(JOINTS):
+            p, d = _PROX[j], _DIST[j]
+            rel = R[p].T @ R[d]  # IMU_D -> IMU_P
+            # δrel (distal IMU frame) = δD - rel^T δP; into the distal anatomical frame with M_D^T
+            J = np.zeros((3, 12))
+            J[:, 0:3] = -rel.T
+            J[:, 6:9] = np.eye(3)
+            sel = np.r_[6 * p: 6 * p + 6, 6 * d: 6 * d + 6]
+            C = cov[np.ix_(sel, sel)]
+            C_rel = J @ C @ J.T
+            Md = self._M[d]
+            C_anat = Md.T @ C_rel @ Md
+            abc = np.radians(a[joint_slice(joint)]) * _SIGNS[j]
+            E = _euler_rate_inverse(abc)
+            C_abc = E @ C_anat @ E.T
+            std[joint_slice(joint)] = np.degrees(np.sqrt(np.clip(np.diag(C_abc), 0.0, None)))
+        self._std_deg = std
+
+    # ----------------------------------------------------------------------------- refined output
+    def _refine_up_to(self, kf: _Keyframe) -> list[JointAngles]:
+        """Refined angles of the grid steps from the previous refined keyframe up to ``kf``."""
+        prev = self._last_refined_kf
+        if kf.D is None:
+            kf.D = prev.D.copy() if prev is not None else self._D_init.copy()
+        steps = []
+        while self._steps and self._steps[0].t_s < kf.t_s:
+            steps.append(self._steps.popleft())
+        self._last_refined_kf = kf
+        if not steps:
+            return []
+        if prev is None:
+            return self._refined_angles(steps, kf.D, kf.D, kf.t_s, kf.t_s)
+        return self._refined_angles(steps, prev.D, kf.D, prev.t_s, kf.t_s)
+
+    def _refined_angles(self, steps, D_a, D_b, t_a, t_b) -> list[JointAngles]:
+        t = np.array([s.t_s for s in steps])
+        D = _rel_correction(D_a, D_b, t_a, t_b, t)
+        Rf = np.stack([s.R_fused for s in steps])
+        a = angles_deg(D @ Rf, self._M)
+        return [JointAngles(float(t[i]), a[i], self._std_deg.copy(), self._observable.copy(), "refined",
+                            self.state) for i in range(len(steps))]
+
+
+def statics_from_doc(doc: dict) -> tuple[Statics, dict[str, np.ndarray] | None, CalibrationState]:
+    """Inverse of :meth:`StreamingEstimator.statics_doc` (raises KeyError/ValueError on bad input)."""
+    st = Statics({k: np.asarray(v, float) for k, v in doc["vectors_m"].items()},
+                 {k: np.asarray(v, float) for k, v in doc["axes"].items()},
+                 np.asarray(doc["pelvis_up"], float),
+                 {k: np.asarray(v, float) for k, v in doc.get("gyr_bias_rad_s", {}).items()},
+                 {k: np.asarray(v, float) for k, v in doc.get("acc_bias_m_s2", {}).items()})
+    foot = {k: np.asarray(v, float) for k, v in doc.get("foot_frames", {}).items()} or None
+    if set(st.vectors) != set(K.VECTORS):
+        raise ValueError("vectors_m must name the 12 IMU→joint vectors")
+    return st, foot, CalibrationState(doc.get("state", "calibrated"))
+
+
+__all__ = ["GridStep", "StreamingEstimator", "StreamingOptions", "angles_deg", "statics_from_doc", "diag"]

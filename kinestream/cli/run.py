@@ -1,0 +1,152 @@
+"""``kinestream run SOURCE``: live ports or a recording → joint angles, continuously.
+
+SOURCE is a box configuration (``.toml``: live serial ports) or a recording (``.kcap``/``.h5``,
+replayed through the same code; ``--speed 1.0`` paces it in real time). The refined stream goes to
+the angle CSV (flushed every second); both stages, health and calibration go over Zenoh unless
+``--no-zenoh``. Ctrl-C / SIGTERM stop cleanly: the smoother window is flushed as refined angles,
+the file is closed and the estimator state persisted.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from pathlib import Path
+
+import typer
+
+from kinestream.errors import ConfigError, KinestreamError
+
+log = logging.getLogger(__name__)
+
+
+def _open_source(source: Path, speed: float | None, stop: threading.Event):
+    if source.suffix.lower() == ".toml":
+        from kinestream.config import load_config
+        from kinestream.live_source import LiveSource
+
+        cfg = load_config(source)
+        if cfg.missing_segments:
+            raise ConfigError(f"{source}: no IMU configured for {', '.join(cfg.missing_segments)}; "
+                              "the body model needs all seven")
+        return LiveSource(cfg, stop=stop), cfg
+    from kinestream.sources import open_recording
+
+    src = open_recording(source)
+    if speed is None:
+        return src, None
+    return _Paced(src, speed), None
+
+
+class _Paced:
+    """A paced view of a source that keeps its ``stats`` and ``close``."""
+
+    def __init__(self, src, speed: float) -> None:
+        from kinestream.pacing import paced
+
+        self.src = src
+        self._it = paced(src, speed)
+
+    def __iter__(self):
+        return self._it
+
+    @property
+    def stats(self):
+        return self.src.stats
+
+    def close(self) -> None:
+        self.src.close()
+
+
+def run_command(
+    source: Path = typer.Argument(..., help="Box configuration (.toml) or recording (.kcap, .h5)."),
+    calibration: Path | None = typer.Option(None, "--calibration", "-c",
+                                            help="Calibration file (JSON); without it: self-calibrate."),
+    output: Path | None = typer.Option(None, "--output", "-o", help="Angle CSV of the refined stream."),
+    speed: str = typer.Option("max", "--speed", help="Replay speed: 'max' or a factor of real time."),
+    no_zenoh: bool = typer.Option(False, "--no-zenoh", help="Do not publish over Zenoh."),
+    zenoh_listen: list[str] = typer.Option([], "--zenoh-listen", help="Zenoh endpoint to listen on."),
+    zenoh_connect: list[str] = typer.Option([], "--zenoh-connect", help="Zenoh endpoint to connect to."),
+    state_dir: Path | None = typer.Option(None, "--state-dir",
+                                          help="Folder of the persisted estimator state (resume)."),
+    box_id: str = typer.Option("box01", "--box-id", help="Box id for Zenoh keys (recordings)."),
+    selfcal_s: float = typer.Option(30.0, "--selfcal-s", help="Self-calibration batch length, s."),
+    lag_s: float = typer.Option(2.0, "--lag-s", help="Fixed-lag window, s."),
+) -> None:
+    """Estimate joint angles from live ports or a recording, continuously."""
+    from kinestream.estimator.streaming import StreamingEstimator, StreamingOptions, statics_from_doc
+    from kinestream.listeners import CsvListener, ZenohListener
+    from kinestream.pacing import parse_speed
+    from kinestream.pipeline import Pipeline
+    from kinestream.records import CalibrationState
+    from kinestream.state_store import StateStore
+
+    try:
+        sp = parse_speed(speed)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--speed") from None
+    if not source.exists():
+        raise KinestreamError(f"{source}: no such file; pass a box configuration (.toml) or a recording")
+    stop = threading.Event()
+    src, cfg = _open_source(source, sp, stop)
+    if cfg is not None:
+        box_id = cfg.box_id
+        if output is None and cfg.output.csv is not None:
+            output = cfg.output.csv
+        if calibration is None and cfg.estimator.calibration is not None:
+            calibration = cfg.estimator.calibration
+        if state_dir is None:
+            state_dir = cfg.estimator.state_dir
+    store = StateStore(state_dir) if state_dir is not None else None
+    opts = StreamingOptions(selfcal_s=selfcal_s, lag_s=lag_s)
+    statics, foot, cal_state = None, None, CalibrationState.CALIBRATED
+    saved = store.load() if store is not None else None
+    if calibration is not None:
+        from kinestream.estimator.calibration import load_calibration
+
+        statics = load_calibration(calibration).statics
+        if saved is not None:
+            log.info("a calibration file was given: the saved state in %s is not used", store.path)
+    elif saved is not None:
+        try:
+            statics, foot, cal_state = statics_from_doc(saved)
+            log.info("resuming from %s (%s)", store.path, cal_state.value)
+        except (KeyError, TypeError, ValueError) as exc:
+            log.warning("%s: saved state unusable (%s); self-calibrating", store.path, exc)
+    est = StreamingEstimator(opts, statics, cal_state, foot)
+    listeners = []
+    if output is not None:
+        csv = CsvListener(output)
+        listeners.append(csv)
+        log.info("writing refined angles to %s", csv.path)
+    if not no_zenoh:
+        from kinestream.zenoh_io import BoxPublisher, ZenohSettings
+
+        settings = ZenohSettings.from_table(cfg.zenoh_table if cfg is not None else {}, box_id)
+        settings = settings.with_overrides(zenoh_listen or None, zenoh_connect or None)
+        pub = BoxPublisher(settings, box_id)
+        pub.open()
+        listeners.append(ZenohListener(pub))
+    pipe = Pipeline(src, est, listeners, state_store=store, stop=stop)
+
+    def _on_signal(signum, frame):
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        st = pipe.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    lat = st.latency_ms
+    typer.echo(f"{st.samples} samples, {st.data_s:.1f} s of data in {st.wall_s:.1f} s; "
+               f"{st.refined} refined / {st.live} live angle records; calibration {st.calibration}; "
+               f"real-time factor {st.rtf():.3f} (" + ", ".join(f"{s} {st.rtf(s):.3f}" for s in st.stage_s)
+               + f"); live latency p50 {lat.get('live_p50')} ms, p95 {lat.get('live_p95')} ms"
+               + ("; stopped on request" if st.stopped else ""), err=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("run")(run_command)

@@ -1,0 +1,154 @@
+"""From the merged sample stream to the common grid: all seven IMUs at every pelvis sample time.
+
+:class:`GridAssembler` holds each pelvis sample until every other IMU has a sample at or after its
+time, then interpolates the other IMUs linearly to it (the same rule as the offline solve's
+``common_grid``). An IMU that has sent nothing for ``max_wait_s`` of pelvis time does not hold the
+grid back: its last values are held and the step is marked in ``stale``. :class:`FusionStage` runs
+one streaming orientation filter per IMU on the grid (as the offline solve fuses the resampled data).
+Units: s, m/s², rad/s; orientations IMU→nav.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from kinestream.conventions import SEGMENTS
+from kinestream.fusion import FusionParams, OrientationFilter
+from kinestream.fusion.ekf import quat_to_matrix
+from kinestream.records import ImuSample, SampleFlag
+
+log = logging.getLogger(__name__)
+
+_SKIP = int(SampleFlag.INVALID | SampleFlag.DUPLICATE)
+_IDX = {s: i for i, s in enumerate(SEGMENTS)}
+
+
+@dataclass
+class RawStep:
+    """One grid step before fusion: time (s), (7, 3) specific force and rate, arrival (monotonic s)."""
+
+    t_s: float
+    acc: np.ndarray
+    gyr: np.ndarray
+    arrival_s: float
+    stale: tuple[str, ...] = ()
+
+
+class GridAssembler:
+    """Resample the merged stream onto the pelvis sample times.
+
+    Args:
+        max_wait_s: how far (pelvis time) the grid may run ahead of a silent IMU before that IMU's
+            last values are held, s.
+    """
+
+    def __init__(self, max_wait_s: float = 0.25) -> None:
+        self.max_wait_s = float(max_wait_s)
+        self._hist: list[collections.deque] = [collections.deque() for _ in SEGMENTS]  # (t, acc, gyr)
+        self._pending: collections.deque[tuple[float, float]] = collections.deque()  # (t, arrival)
+        self.skipped = 0
+        self.stale_steps = 0
+        self.steps = 0
+
+    @property
+    def queue_depth(self) -> int:
+        """Pelvis samples waiting for the other IMUs."""
+        return len(self._pending)
+
+    def push(self, s: ImuSample, arrival_s: float) -> list[RawStep]:
+        """Add one sample; returns the grid steps that became complete."""
+        i = _IDX.get(s.segment)
+        t = s.t_s
+        if i is None or not (t == t) or (int(s.flags) & _SKIP):
+            self.skipped += 1
+            return []
+        h = self._hist[i]
+        if h and t <= h[-1][0]:
+            self.skipped += 1
+            return []
+        h.append((t, s.acc_m_s2, s.gyr_rad_s))
+        if i == 0:
+            self._pending.append((t, arrival_s))
+        return self._emit()
+
+    def _emit(self) -> list[RawStep]:
+        out = []
+        hist = self._hist
+        while self._pending:
+            t, arrival = self._pending[0]
+            newest_pelvis = hist[0][-1][0]
+            ready = True
+            for i in range(1, len(SEGMENTS)):
+                h = hist[i]
+                if not h or h[-1][0] < t:
+                    if h and newest_pelvis - h[-1][0] > self.max_wait_s:
+                        continue  # silent IMU: hold its last value
+                    if not h and newest_pelvis - t > self.max_wait_s:
+                        continue
+                    ready = False
+                    break
+            if not ready:
+                break
+            self._pending.popleft()
+            acc = np.empty((len(SEGMENTS), 3))
+            gyr = np.empty((len(SEGMENTS), 3))
+            stale = []
+            for i, h in enumerate(hist):
+                while len(h) >= 2 and h[1][0] <= t:
+                    h.popleft()
+                if not h:
+                    acc[i] = math.nan
+                    gyr[i] = math.nan
+                    stale.append(SEGMENTS[i])
+                    continue
+                t0, a0, g0 = h[0]
+                if t0 >= t or len(h) == 1:
+                    acc[i], gyr[i] = a0, g0
+                    if t0 < t and i:
+                        stale.append(SEGMENTS[i])
+                    continue
+                t1, a1, g1 = h[1]
+                w = (t - t0) / (t1 - t0)
+                acc[i] = a0 + w * (a1 - a0)
+                gyr[i] = g0 + w * (g1 - g0)
+            if stale:
+                self.stale_steps += 1
+            self.steps += 1
+            out.append(RawStep(t, acc, gyr, arrival, tuple(stale)))
+        return out
+
+
+class FusionStage:
+    """One :class:`~kinestream.fusion.OrientationFilter` per IMU, stepped on the grid.
+
+    ``update(step)`` returns ``(R (7, 3, 3) IMU→nav, gyro bias (7, 3) rad/s)``, or None until every
+    filter is initialised.
+    """
+
+    def __init__(self, params: FusionParams | None = None) -> None:
+        self.filters = [OrientationFilter(params, seg) for seg in SEGMENTS]
+        self.rejected_steps = 0
+
+    def update(self, step: RawStep) -> tuple[np.ndarray, np.ndarray] | None:
+        R = np.empty((len(SEGMENTS), 3, 3))
+        b = np.empty((len(SEGMENTS), 3))
+        ok = True
+        t = step.t_s
+        acc, gyr = step.acc.tolist(), step.gyr.tolist()
+        for i, f in enumerate(self.filters):
+            a, g = acc[i], gyr[i]
+            f.step(t, a[0], a[1], a[2], g[0], g[1], g[2], 0)
+            if not f.initialized:
+                ok = False
+                continue
+            R[i] = quat_to_matrix(f.q_wxyz)
+            b[i] = f.gyr_bias_rad_s
+        if not ok:
+            self.rejected_steps += 1
+            return None
+        return R, b

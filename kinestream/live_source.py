@@ -1,0 +1,104 @@
+"""Live source: box configuration → serial ports → parsers → time alignment → ImuSample stream.
+
+:class:`LiveSource` has the interface of the recording sources (an iterator of
+:class:`~kinestream.records.ImuSample` merged in output-time order, ``segments``, ``stats``,
+``close()``). It reads the configured ports with one :class:`~kinestream.drivers.serial_port.PortReader`
+(one selector thread, per-port reconnect with back-off; Xbus devices are configured on every open by
+:func:`~kinestream.drivers.xbus_device.configure_hook`) and decodes, aligns and reorders exactly as
+a capture replay does: it reuses :class:`~kinestream.sources.CaptureSource`'s machinery, with the
+reader's chunks in place of the capture's records.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections.abc import Iterator
+
+from kinestream.config import BoxConfig
+from kinestream.drivers.serial_port import PortReader, PortSpec
+from kinestream.drivers.timealign import AlignParams, TimeAligner
+from kinestream.drivers.xbus_device import configure_hook
+from kinestream.sources import CaptureSource, _Port
+
+log = logging.getLogger(__name__)
+
+
+class LiveSource(CaptureSource):
+    """Samples from the box's serial ports, aligned to the pelvis clock.
+
+    Args:
+        config: the box configuration (ports, segments, Xbus rates).
+        stop: event that ends the iteration (e.g. set by a signal handler); the iterator also
+            returns now and then while ports are silent so the caller can check it.
+        reorder_s: reorder buffer depth in output time, s.
+        align: time-alignment tuning.
+        configure: run the Xbus configuration conversation on each open.
+        poll_s: how long one wait for data may block, s.
+    """
+
+    def __init__(self, config: BoxConfig, stop: threading.Event | None = None, reorder_s: float = 0.05,
+                 align: AlignParams | None = None, configure: bool = True, poll_s: float = 0.2) -> None:
+        from kinestream.drivers.khub import KhubParser
+        from kinestream.drivers.xbus import XbusSampleDecoder
+
+        self.path = config.source
+        self.config = config
+        self.manifest = {"ports": config.manifest_ports(), "box_id": config.box_id}
+        self._ports = {}
+        for index, pc in enumerate(config.ports):
+            if pc.protocol == "xbus":
+                dec = XbusSampleDecoder(pc.segment, rate_hz=float(pc.output_rate_hz or 200))
+                self._ports[index] = _Port(index, "xbus", dec, f"xbus{index}", {pc.segment: None})
+            else:
+                self._ports[index] = _Port(index, "khub", KhubParser(dict(pc.sensors)), f"khub{index}",
+                                           {seg: i for i, seg in pc.sensors.items()})
+        self.segments = config.segments
+        self.aligner = TimeAligner(reference="pelvis", params=align)
+        self._reorder_s = float(reorder_s)
+        self._heap = []
+        self._tie = 0
+        self._t_max = -math.inf
+        self._ready = []
+        self._ready_pos = 0
+        self._done = False
+        self.unknown_port_records = 0
+        self._stop = stop if stop is not None else threading.Event()
+        self._poll_s = float(poll_s)
+        specs = [PortSpec(pc.name, pc.path, pc.baud) for pc in config.ports]
+        self.reader = PortReader(specs, on_open=configure_hook(config.ports) if configure else None)
+        self.reader.start()
+        self._records = self._chunks()
+
+    def _chunks(self) -> Iterator:
+        while not self._stop.is_set():
+            chunk = self.reader.get(self._poll_s)
+            if chunk is not None:
+                yield chunk
+
+    def __next__(self):
+        if self._stop.is_set():
+            raise StopIteration
+        return super().__next__()
+
+    @property
+    def truncated_bytes(self) -> int:
+        return 0
+
+    @property
+    def stats(self) -> dict[str, dict]:
+        out = super().stats
+        status = {st.index: st for st in self.reader.status()}
+        for d in out.values():
+            st = status.get(d.get("port"))
+            if st is not None:
+                d["connected"] = st.connected
+                d["reconnects"] = st.reconnects
+                d["last_error"] = st.last_error
+        return out
+
+    def close(self) -> None:
+        self._stop.set()
+        super().close()
+        self.reader.stop()

@@ -1,0 +1,267 @@
+"""The streaming pipeline: source → grid → fusion → fixed-lag smoother → listeners, one thread.
+
+A source is any iterator of :class:`~kinestream.records.ImuSample` (a live
+:class:`~kinestream.live_source.LiveSource`, a recording from
+:func:`~kinestream.sources.open_recording`, optionally wrapped in :func:`~kinestream.pacing.paced`
+for real-time replay). Data flow one way through typed records: ``ImuSample`` →
+:class:`~kinestream.grid.RawStep` → :class:`~kinestream.estimator.streaming.GridStep` →
+:class:`~kinestream.records.JointAngles` → every :class:`~kinestream.listeners.Listener`.
+
+Per stage (``drivers`` = reading/decoding/aligning, ``fusion`` = grid + orientation filters,
+``smoother``, ``output`` = listeners) the processing time is accumulated, so the real-time factor
+(processing time / data time) of each stage is known; the live and refined latencies (sample
+arrival → angles handed to the listeners, monotonic clock) are kept in sliding windows. A health
+snapshot goes to the listeners every ``health_every_s`` (wall time), and the estimator's static
+state is persisted through a :class:`~kinestream.state_store.StateStore` every ``persist_every_s``
+of data time and at the end.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+from kinestream.estimator.streaming import GridStep, StreamingEstimator
+from kinestream.grid import FusionStage, GridAssembler
+from kinestream.health import LatencyWindow, ProcessMeter, RateMeter, StageHealth, health_snapshot
+from kinestream.listeners import Listener
+from kinestream.records import CalibrationState, ImuSample
+from kinestream.systemd import Watchdog, sd_notify
+
+log = logging.getLogger(__name__)
+
+STAGES = ("drivers", "fusion", "smoother", "output")
+
+
+@dataclass
+class PipelineStats:
+    """Totals of one run.
+
+    Attributes:
+        samples: IMU samples read. steps: grid steps. live / refined: angle records emitted.
+        data_s: output time covered, s. wall_s: wall time of the run, s.
+        stage_s: processing time per stage, s (see module docstring).
+        latency_ms: live/refined latency percentiles, ms.
+        stopped: the run ended on a stop request (Ctrl-C / SIGTERM) rather than end of data.
+        calibration: final calibration state.
+    """
+
+    samples: int = 0
+    steps: int = 0
+    live: int = 0
+    refined: int = 0
+    data_s: float = 0.0
+    wall_s: float = 0.0
+    stage_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+    latency_ms: dict[str, float | None] = field(default_factory=dict)
+    stopped: bool = False
+    calibration: str = CalibrationState.NONE.value
+
+    def rtf(self, stage: str | None = None) -> float:
+        """Real-time factor of one stage (or the sum of all), processing s per data s."""
+        if self.data_s <= 0:
+            return math.nan
+        total = self.stage_s[stage] if stage else sum(self.stage_s.values())
+        return total / self.data_s
+
+
+class Pipeline:
+    """Run a source through the estimator into the listeners.
+
+    Args:
+        source: iterator of :class:`ImuSample` (with optional ``stats`` and ``close()``).
+        estimator: the :class:`StreamingEstimator` (configured with calibration / resumed state).
+        listeners: outputs.
+        state_store: where the static state is persisted (None: not persisted).
+        persist_every_s: persistence period in data time, s.
+        health_every_s: health period in wall time, s.
+        stop: an event that ends the run cleanly when set (signal handlers set it).
+    """
+
+    def __init__(self, source: Iterable[ImuSample], estimator: StreamingEstimator,
+                 listeners: Sequence[Listener] = (), *, state_store=None, persist_every_s: float = 30.0,
+                 health_every_s: float = 1.0, stop: threading.Event | None = None) -> None:
+        self.source = source
+        self.estimator = estimator
+        self.listeners = list(listeners)
+        self.state_store = state_store
+        self.persist_every_s = float(persist_every_s)
+        self.health_every_s = float(health_every_s)
+        self.stop = stop if stop is not None else threading.Event()
+        self.grid = GridAssembler()
+        self.fusion = FusionStage()
+        self.stats = PipelineStats()
+        self.live_latency = LatencyWindow(2000)
+        self.refined_latency = LatencyWindow(2000)
+        self._rates = {s: RateMeter() for s in STAGES}
+        self._t0_data = math.nan
+        self._last_persist_t = math.nan
+        self._last_calibration = None
+        self._ready_sent = False
+        self._watchdog = Watchdog()
+        self._process = None
+        self.last_health: dict | None = None
+        self._arrivals: collections.deque[tuple[float, float]] = collections.deque(maxlen=200_000)
+
+    # ----------------------------------------------------------------------------- run
+    def run(self) -> PipelineStats:
+        """Process until the source ends or :attr:`stop` is set; flush everything; return stats."""
+        st = self.stats
+        pc = time.perf_counter
+        wall0 = pc()
+        next_health = time.monotonic() + self.health_every_s
+        try:
+            self._process = ProcessMeter()
+        except Exception:  # psutil missing or unsupported: health simply lacks the process block
+            self._process = None
+        it = iter(self.source)
+        try:
+            while not self.stop.is_set():
+                t_a = pc()
+                try:
+                    s = next(it)
+                except StopIteration:
+                    break
+                arrival = time.monotonic()
+                st.samples += 1
+                raw = self.grid.push(s, arrival)
+                t_b = pc()
+                st.stage_s["drivers"] += t_b - t_a
+                if raw:
+                    self._process_steps(raw)
+                now = time.monotonic()
+                if now >= next_health:
+                    next_health = now + self.health_every_s
+                    self._health()
+            st.stopped = self.stop.is_set()
+            t0 = pc()
+            out = self.estimator.finish()
+            st.stage_s["smoother"] += pc() - t0
+            self._dispatch(out, time.monotonic())
+        finally:
+            self._persist(force=True)
+            self._health()
+            for lst in self.listeners:
+                try:
+                    lst.close()
+                except Exception as exc:  # one broken output must not lose the others' data
+                    log.error("closing %s failed: %s", type(lst).__name__, exc)
+            close = getattr(self.source, "close", None)
+            if close is not None:
+                close()
+            st.wall_s = pc() - wall0
+            st.latency_ms = {**self.live_latency.percentiles_ms("live_"),
+                             **self.refined_latency.percentiles_ms("refined_")}
+            st.calibration = self.estimator.state.value
+        return st
+
+    def _process_steps(self, raw) -> None:
+        st = self.stats
+        pc = time.perf_counter
+        for r in raw:
+            t0 = pc()
+            fused = self.fusion.update(r)
+            t1 = pc()
+            st.stage_s["fusion"] += t1 - t0
+            if fused is None:
+                continue
+            st.steps += 1
+            self._arrivals.append((r.t_s, r.arrival_s))
+            if self._t0_data != self._t0_data:
+                self._t0_data = r.t_s
+            st.data_s = r.t_s - self._t0_data
+            out = self.estimator.push(GridStep(r.t_s, r.acc, r.gyr, fused[0], fused[1], r.arrival_s))
+            t2 = pc()
+            st.stage_s["smoother"] += t2 - t1
+            self._rates["smoother"].tick()
+            if out:
+                self._dispatch(out, time.monotonic(), r.arrival_s)
+                st.stage_s["output"] += pc() - t2
+            if self.persist_every_s > 0 and (self._last_persist_t != self._last_persist_t
+                                             or r.t_s - self._last_persist_t >= self.persist_every_s):
+                if self.estimator.statics is not None:
+                    self._persist()
+                    self._last_persist_t = r.t_s
+        self._watchdog.kick()
+
+    def _dispatch(self, out, now: float, arrival: float | None = None) -> None:
+        st = self.stats
+        for a in out:
+            if a.stage == "live":
+                st.live += 1
+                if arrival is not None:
+                    self.live_latency.add(now - arrival)
+            else:
+                st.refined += 1
+                age = self._refined_age(a, now)
+                if age == age:
+                    self.refined_latency.add(age)
+            for lst in self.listeners:
+                lst.on_angles(a)
+        if out and not self._ready_sent:
+            self._ready_sent = True
+            sd_notify("READY=1")
+        cal = self.estimator.state
+        if cal != self._last_calibration and self.estimator.statics is not None:
+            self._last_calibration = cal
+            doc = self.estimator.statics_doc()
+            for lst in self.listeners:
+                lst.on_calibration(doc)
+
+    def _refined_age(self, a, now: float) -> float:
+        """Refined latency: how long after its own step arrived the refined record is handed out, s."""
+        q = self._arrivals
+        arr = math.nan
+        while q and q[0][0] <= a.t_s:
+            t, arr = q.popleft()
+        return now - arr
+
+    # ----------------------------------------------------------------------------- health, state
+    def health(self) -> dict:
+        """The current health snapshot body (see :func:`kinestream.health.health_snapshot`)."""
+        st = self.stats
+        est = self.estimator
+        stages = {
+            "drivers": StageHealth(rate_hz=self._sample_rate(), queue_depth=self.grid.queue_depth),
+            "fusion": StageHealth(rate_hz=self._rates["smoother"].rate_hz(), queue_depth=0),
+            "smoother": StageHealth(rate_hz=self._rates["smoother"].rate_hz(),
+                                    queue_depth=est.buffered_steps),
+            "output": StageHealth(rate_hz=self._rates["smoother"].rate_hz(), queue_depth=0),
+        }
+        sensors = None
+        src_stats = getattr(self.source, "stats", None)
+        if isinstance(src_stats, dict) and src_stats:
+            sensors = {seg: {"connected": bool(d.get("connected", True)), "rate_hz": d.get("rate_hz"),
+                             "errors": int(d.get("checksum_errors", 0) or 0)} for seg, d in src_stats.items()}
+        return health_snapshot(
+            uptime_s=st.wall_s if st.wall_s else 0.0, calibration=est.state, stages=stages,
+            latency_ms={**self.live_latency.percentiles_ms("live_"),
+                        **self.refined_latency.percentiles_ms("refined_")},
+            dropped={"samples": self.grid.skipped, "stale_steps": self.grid.stale_steps},
+            sensors=sensors, process=self._process,
+            rtf={s: (round(st.stage_s[s] / st.data_s, 4) if st.data_s > 0 else None) for s in STAGES},
+            smoother={"window_keyframes": est.window_keyframes, "updates": est.updates,
+                      "restarts": est.restarts, "failures": est.failures},
+            data_time_s=round(st.data_s, 3))
+
+    def _sample_rate(self) -> float:
+        return self.stats.samples / self.stats.data_s if self.stats.data_s > 0 else 0.0
+
+    def _health(self) -> None:
+        doc = self.health()
+        self.last_health = doc
+        for lst in self.listeners:
+            lst.on_health(doc)
+
+    def _persist(self, force: bool = False) -> None:
+        if self.state_store is None or self.estimator.statics is None:
+            return
+        try:
+            self.state_store.save(self.estimator.statics_doc())
+        except OSError as exc:
+            log.error("cannot persist the estimator state to %s: %s", self.state_store.path, exc)
