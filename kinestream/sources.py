@@ -75,7 +75,7 @@ def _rename(segment: str, segment_map: dict[str, str] | None) -> str:
 
 
 class _Port:
-    __slots__ = ("index", "protocol", "decoder", "clock", "segments", "sensor_of")
+    __slots__ = ("index", "protocol", "decoder", "clock", "segments")
 
     def __init__(self, index: int, protocol: str, decoder, clock: str, segments: dict[str, int | None]):
         self.index = index
@@ -83,6 +83,165 @@ class _Port:
         self.decoder = decoder
         self.clock = clock
         self.segments = segments  # segment -> khub sensor index (None for Xbus)
+
+
+class PortSet:
+    """Decoders and time alignment for a set of serial ports described by manifest port entries.
+
+    The same code serves capture files and live ports: feed each chunk read from a port with its host
+    monotonic arrival time and get the samples whose output time (pelvis clock) is known.
+
+    Args:
+        ports: manifest entries (protocols.md §3): ``{"index", "protocol": "xbus", "segment"}`` or
+            ``{"index", "protocol": "khub", "sensors": {"0": "pelvis", ...}}``.
+        segment_map: optional renaming of the entries' segment names.
+        reference: segment whose clock is the output time base.
+        align: time-alignment tuning.
+        rate_hz: nominal Xbus rate (used only before the device period is measured).
+        where: names the origin in error messages (a file path, "config").
+    """
+
+    def __init__(
+        self,
+        ports: list[dict],
+        segment_map: dict[str, str] | None = None,
+        reference: str = "pelvis",
+        align: AlignParams | None = None,
+        rate_hz: float = 200.0,
+        where: str = "ports",
+    ) -> None:
+        self._ports: dict[int, _Port] = {}
+        seen: dict[str, str] = {}
+        for entry in ports:
+            index = int(entry["index"])
+            if entry["protocol"] == "xbus":
+                seg = _rename(entry["segment"], segment_map)
+                port = _Port(index, "xbus", XbusSampleDecoder(seg, rate_hz=rate_hz), f"xbus{index}",
+                             {seg: None})
+            elif entry["protocol"] == "khub":
+                try:
+                    sensors = {int(k): _rename(str(v), segment_map) for k, v in entry["sensors"].items()}
+                except (TypeError, ValueError, AttributeError):
+                    raise RecordingError(
+                        f"{where}: khub port {index} 'sensors' must map sensor indices to segments"
+                    ) from None
+                port = _Port(index, "khub", KhubParser(sensors), f"khub{index}",
+                             {seg: i for i, seg in sensors.items()})
+            else:
+                raise RecordingError(f"{where}: port {index} has unknown protocol {entry['protocol']!r}")
+            for seg in port.segments:
+                if seg in seen:
+                    raise RecordingError(
+                        f"{where}: segment {seg!r} is on both {seen[seg]} and port {index}; "
+                        "fix the port list or pass a segment_map"
+                    )
+                seen[seg] = f"port {index}"
+                if seg not in SEGMENTS:
+                    log.warning("%s: port %d carries segment %r, which is not one of %s",
+                                where, index, seg, ", ".join(SEGMENTS))
+            self._ports[index] = port
+        self.segments: tuple[str, ...] = tuple(seen)
+        self.aligner = TimeAligner(reference=reference, params=align)
+        self.unknown_port_records = 0
+        self._last_host: dict[int, int] = {}
+
+    @property
+    def pending(self) -> int:
+        """Samples held by the aligner because their clock is not aligned yet."""
+        return self.aligner.pending
+
+    def feed(self, host_ns: int, port: int, data: bytes) -> list[ImuSample]:
+        """One chunk read from ``port`` at host monotonic time ``host_ns`` -> aligned samples."""
+        p = self._ports.get(port)
+        if p is None:
+            self.unknown_port_records += 1
+            return []
+        self._last_host[port] = host_ns
+        samples = p.decoder.feed(data)
+        if not samples:
+            return samples
+        push = self.aligner.push
+        out: list[ImuSample] = []
+        for s in samples:
+            out += push(s, host_ns, p.clock)
+        return out
+
+    def flush(self) -> list[ImuSample]:
+        """End of stream: what the decoders and the aligner still hold."""
+        out: list[ImuSample] = []
+        for index, p in self._ports.items():
+            for s in p.decoder.flush():
+                out += self.aligner.push(s, self._last_host.get(index, 0), p.clock)
+        return out + self.aligner.flush()
+
+    @property
+    def stats(self) -> dict[str, dict]:
+        """Per segment: decoder counters, port, protocol, clock and the clock estimate vs the pelvis."""
+        clocks = self.aligner.clock_info()
+        out: dict[str, dict] = {}
+        for port in self._ports.values():
+            ck = clocks.get(port.clock, {})
+            for seg, sensor in port.segments.items():
+                if port.protocol == "xbus":
+                    d = dict(port.decoder.counters())
+                else:
+                    d = dict(port.decoder.counters(sensor))
+                    d["sensor"] = sensor
+                d["port"] = port.index
+                d["protocol"] = port.protocol
+                d["clock"] = port.clock
+                d["drift_ppm"] = ck.get("drift_ppm", math.nan)
+                d["offset_s"] = ck.get("offset_s", math.nan)
+                d["clock_reference"] = ck.get("reference", False)
+                out[seg] = d
+        return out
+
+
+class TimeMerger:
+    """Reorder buffer: merges aligned samples of several clocks into ``t_s`` order.
+
+    A sample is released once the newest time seen is ``reorder_s`` past it. While a clock is still
+    warming up (``pending`` > 0 in :meth:`push`: start-up, a port that starts late, a clock jump) all
+    output is held, for at most ``max_hold_s``, so that clock's samples can be slotted in order.
+    """
+
+    def __init__(self, reorder_s: float = 0.05, max_hold_s: float = 3.0) -> None:
+        self.reorder_s = float(reorder_s)
+        self.max_hold_s = float(max_hold_s)
+        self._heap: list[tuple[float, int, ImuSample]] = []
+        self._tie = 0
+        self._t_max = -math.inf
+        self._hold_from: float | None = None
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    def push(self, samples: list[ImuSample], pending: int = 0) -> list[ImuSample]:
+        """Add aligned samples; return those now ready, in ``t_s`` order."""
+        heap = self._heap
+        for a in samples:
+            self._tie += 1
+            heapq.heappush(heap, (a.t_s, self._tie, a))
+            if a.t_s > self._t_max:
+                self._t_max = a.t_s
+        limit = self._t_max - self.reorder_s
+        if pending:
+            if self._hold_from is None or not math.isfinite(self._hold_from):
+                self._hold_from = self._t_max
+            if not math.isfinite(self._t_max) or self._t_max - self._hold_from < self.max_hold_s:
+                return []
+        else:
+            self._hold_from = None
+        out = []
+        while heap and heap[0][0] < limit:
+            out.append(heapq.heappop(heap)[2])
+        return out
+
+    def drain(self) -> list[ImuSample]:
+        """Everything still buffered, in ``t_s`` order."""
+        out = [heapq.heappop(self._heap)[2] for _ in range(len(self._heap))]
+        self._hold_from = None
+        return out
 
 
 class CaptureSource(Source):
@@ -112,48 +271,19 @@ class CaptureSource(Source):
         self.path = Path(path)
         self.reader = CaptureReader(self.path)
         self.manifest = self.reader.manifest
-        self._ports: dict[int, _Port] = {}
-        seen: dict[str, str] = {}
-        for entry in self.reader.ports:
-            index = int(entry["index"])
-            if entry["protocol"] == "xbus":
-                seg = _rename(entry["segment"], segment_map)
-                port = _Port(index, "xbus", XbusSampleDecoder(seg, rate_hz=rate_hz), f"xbus{index}",
-                             {seg: None})
-            else:
-                try:
-                    sensors = {int(k): _rename(str(v), segment_map) for k, v in entry["sensors"].items()}
-                except (TypeError, ValueError):
-                    raise RecordingError(
-                        f"{self.path}: khub port {index} 'sensors' keys must be sensor indices"
-                    ) from None
-                port = _Port(index, "khub", KhubParser(sensors), f"khub{index}",
-                             {seg: i for i, seg in sensors.items()})
-            for seg in port.segments:
-                if seg in seen:
-                    raise RecordingError(
-                        f"{self.path}: segment {seg!r} is on both {seen[seg]} and port {index}; "
-                        "fix the manifest or pass a segment_map"
-                    )
-                seen[seg] = f"port {index}"
-                if seg not in SEGMENTS:
-                    log.warning("%s: port %d carries segment %r, which is not one of %s",
-                                self.path, index, seg, ", ".join(SEGMENTS))
-            self._ports[index] = port
-        self.segments = tuple(seen)
-        self.aligner = TimeAligner(reference=reference, params=align)
-        self._reorder_s = float(reorder_s)
-        self._heap: list[tuple[float, int, ImuSample]] = []
-        self._tie = 0
-        self._t_max = -math.inf
+        self.portset = PortSet(self.reader.ports, segment_map=segment_map, reference=reference, align=align,
+                             rate_hz=rate_hz, where=str(self.path))
+        self.segments = self.portset.segments
+        self.aligner = self.portset.aligner
+        self._merger = TimeMerger(reorder_s, max_hold_s)
         self._records = iter(self.reader)
         self._ready: list[ImuSample] = []
         self._ready_pos = 0
         self._done = False
-        self.unknown_port_records = 0
-        self._last_host: dict[int, int] = {}
-        self._hold_from: float | None = None
-        self._max_hold_s = max_hold_s
+
+    @property
+    def unknown_port_records(self) -> int:
+        return self.portset.unknown_port_records
 
     def __next__(self) -> ImuSample:
         while self._ready_pos >= len(self._ready):
@@ -168,44 +298,14 @@ class CaptureSource(Source):
 
     def _pump(self) -> None:
         """Read records until some samples are ready (or the file ends)."""
-        heap = self._heap
+        feed, merge = self.portset.feed, self._merger.push
         for rec in self._records:
-            port = self._ports.get(rec.port)
-            if port is None:
-                self.unknown_port_records += 1
-                continue
-            push = self.aligner.push
-            self._last_host[rec.port] = rec.host_ns
-            for s in port.decoder.feed(rec.data):
-                for a in push(s, rec.host_ns, port.clock):
-                    self._tie += 1
-                    heapq.heappush(heap, (a.t_s, self._tie, a))
-                    if a.t_s > self._t_max:
-                        self._t_max = a.t_s
-            limit = self._t_max - self._reorder_s
-            if self.aligner.pending:
-                # A clock is still warming up (start, late port, clock jump): hold the merge so its
-                # samples can be slotted in order, but never for more than max_hold_s.
-                if self._hold_from is None or not math.isfinite(self._hold_from):
-                    self._hold_from = self._t_max
-                if not math.isfinite(self._t_max) or self._t_max - self._hold_from < self._max_hold_s:
-                    limit = -math.inf
-            else:
-                self._hold_from = None
-            while heap and heap[0][0] < limit:
-                self._ready.append(heapq.heappop(heap)[2])
-            if self._ready:
+            aligned = feed(rec.host_ns, rec.port, rec.data)
+            ready = merge(aligned, self.portset.pending)
+            if ready:
+                self._ready = ready
                 return
-        for index, port in self._ports.items():
-            for s in port.decoder.flush():
-                for a in self.aligner.push(s, self._last_host.get(index, 0), port.clock):
-                    self._tie += 1
-                    heapq.heappush(heap, (a.t_s, self._tie, a))
-        for a in self.aligner.flush():
-            self._tie += 1
-            heapq.heappush(heap, (a.t_s, self._tie, a))
-        while heap:
-            self._ready.append(heapq.heappop(heap)[2])
+        self._ready = merge(self.portset.flush()) + self._merger.drain()
         self._done = True
 
     @property
@@ -214,24 +314,7 @@ class CaptureSource(Source):
 
     @property
     def stats(self) -> dict[str, dict]:
-        clocks = self.aligner.clock_info()
-        out: dict[str, dict] = {}
-        for port in self._ports.values():
-            ck = clocks.get(port.clock, {})
-            for seg, sensor in port.segments.items():
-                if port.protocol == "xbus":
-                    d = dict(port.decoder.counters())
-                else:
-                    d = dict(port.decoder.counters(sensor))
-                    d["sensor"] = sensor
-                d["port"] = port.index
-                d["protocol"] = port.protocol
-                d["clock"] = port.clock
-                d["drift_ppm"] = ck.get("drift_ppm", math.nan)
-                d["offset_s"] = ck.get("offset_s", math.nan)
-                d["clock_reference"] = ck.get("reference", False)
-                out[seg] = d
-        return out
+        return self.portset.stats
 
     def close(self) -> None:
         self._done = True

@@ -198,3 +198,23 @@ def test_aligned_thigh_time_follows_the_truth_clock(recordings_dir):
     assert np.all(np.abs(lags) < 20.0), lags
     raw = SegmentData(d.t_s[0] + d.t_device_s - d.t_device_s[0], d.acc_m_s2, d.gyr_rad_s, d.flags, d.seq)
     assert abs(_lag_trend_ppm(windows, _gyro_vs_truth_lags_ms(raw, t, rate, windows))) > 60.0
+
+
+def test_portset_and_merger_give_the_capture_source_stream(tmp_path):
+    """The live building blocks (PortSet + TimeMerger) produce exactly what CaptureSource reads."""
+    from kinestream.bench.drivers import synth_records
+    from kinestream.capture import CaptureWriter
+    from kinestream.sources import PortSet, TimeMerger
+
+    ports, records = synth_records("xbus", seconds=4.0, seed=5)
+    path = tmp_path / "s.kcap"
+    with CaptureWriter(path, ports) as w:
+        for r in records:
+            w.write(*r)
+    from_file = [(s.segment, s.seq, s.t_s) for s in open_recording(path)]
+    live, merger, got = PortSet(ports), TimeMerger(), []
+    for r in records:
+        got += merger.push(live.feed(r.host_ns, r.port, r.data), live.pending)
+    got += merger.push(live.flush()) + merger.drain()
+    assert [(s.segment, s.seq, s.t_s) for s in got] == from_file
+    assert len(got) == 7 * 800
