@@ -132,15 +132,21 @@ def run_batch(t_s, acc_m_s2, gyr_rad_s, params: FusionParams | None = None, smoo
     if not smooth or not fwd.initialized or len(t) < 2:
         return FusionResult(t, qf, bf, Pf, rf, fwd.rejected, fwd.gaps)
 
-    # backward pass: time reversed, gyroscope negated and shifted so that the rate applied over
-    # [t_k, t_k+1] is still the one measured at t_k+1; the backward filter sees the bias as -b.
-    gyr_b = np.empty_like(gyr)
-    gyr_b[:-1] = -gyr[1:]
-    gyr_b[-1] = -gyr[-1]
-    fl_b = None
-    if fl is not None:
-        fl_b = fl.copy()
-        fl_b[:-1] |= fl[1:]
+    # backward pass: time reversed and gyroscope negated; the backward filter sees the bias as -b. With
+    # midpoint integration the interval [t_k, t_k+1] uses the same two samples in both directions;
+    # otherwise the gyroscope is shifted so that the rate applied over it is still the one at t_k+1.
+    p = fwd.params
+    if p.gyr_midpoint:
+        gyr_b = -gyr
+        fl_b = fl
+    else:
+        gyr_b = np.empty_like(gyr)
+        gyr_b[:-1] = -gyr[1:]
+        gyr_b[-1] = -gyr[-1]
+        fl_b = None
+        if fl is not None:
+            fl_b = fl.copy()
+            fl_b[:-1] |= fl[1:]
     last = int(np.flatnonzero(~np.isnan(qf[:, 0]))[-1])
     sign = np.diag([1.0, 1.0, 1.0, -1.0, -1.0, -1.0])
     bwd = OrientationFilter(params)

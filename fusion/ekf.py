@@ -8,19 +8,21 @@ Nominal state: orientation ``q`` (sensor → nav, unit quaternion, scalar first)
   inclination, its z component is heading (unobservable without a magnetometer, a gauge);
 * ``δb = b_true − b`` (rad/s).
 
-Every valid sample integrates the bias-corrected gyroscope in closed form (``q ← q ⊗ exp(½ ω dt)``). Every
+Every valid sample integrates the bias-corrected gyroscope in closed form (``q ← q ⊗ exp(½ ω dt)``, ``ω``
+the mean of the rates at both ends of the interval unless ``gyr_midpoint`` is False). Every
 ``update_period_s`` of sensor time the filter
 
 1. propagates the covariance, ``F = [[I, −∫R dt], [0, I]]`` (the integral by the trapezoid rule over the
    period), ``Q = diag(σ_g² T I, σ_b² T I)``;
 2. at rest, applies the bias pseudo-measurement ``ω_lp − b = δb`` (this is what locks the bias);
-3. applies the gravity update with the nav-frame average of the accelerometer over the period, scaled by
-   1/g but not normalised (so it stays linear in the linear acceleration, which then averages out):
-   ``m = mean(R(q) a) / g ≈ e_z + e_z × δθ``, so ``[m_x, m_y] = H x`` with ``H = [[0,−1,0,0,0,0],
-   [1,0,0,0,0,0]]``. The noise is inflated while the motion intensity (a slow low-pass, ``acc_dev_tau_s``,
-   of ``|‖a‖ − g|``) exceeds ``acc_dev_deadzone_m_s2``; samples with ``|‖a‖ − g|`` above ``acc_reject_m_s2``
-   are left out (off by default). Weights that follow each sample's deviation would bias the average of an
-   oscillating acceleration, hence the slow intensity;
+3. applies the gravity update: the accelerometer rotated into the nav frame is low-passed (``acc_lp_tau_s``;
+   the filter state turns with each correction) and scaled by 1/g but not normalised, so it stays linear
+   in the linear acceleration, which then averages out: ``m = lowpass(R(q) a) / g ≈ e_z + e_z × δθ``, so
+   ``[m_x, m_y] = H x`` with ``H = [[0,−1,0,0,0,0], [1,0,0,0,0,0]]``. The noise is inflated while the
+   motion intensity (a slow low-pass, ``acc_dev_tau_s``, of ``|‖a‖ − g|``) exceeds
+   ``acc_dev_deadzone_m_s2``; samples with ``|‖a‖ − g|`` above ``acc_reject_m_s2`` are left out (off by
+   default). Weights that follow each sample's deviation would bias the average of an oscillating
+   acceleration, hence the slow intensity;
 4. injects ``x`` into ``q`` and ``b`` and resets ``x`` to zero.
 
 Samples flagged INVALID or SATURATED, non-finite, saturated by the configured ranges or not later than the
@@ -157,6 +159,10 @@ class OrientationFilter:
         self._lp = [0.0] * 6  # low-pass gyro (3) and accelerometer (3) of the rest detector
         self._rest_time = 0.0
         self._intensity = 0.0  # low-pass mean |‖a‖ − g|, m/s²
+        self._vlp = [0.0, 0.0, 0.0]  # low-pass of R(q) a in the nav frame, m/s²
+        self._vlp_ready = False
+        self._vlp_age = 0.0
+        self._gprev = None  # previous accepted gyroscope sample (midpoint integration), rad/s
         self._clear_period()
 
     def set_state(self, t_s: float, q_wxyz, gyr_bias_rad_s, cov: np.ndarray | None = None) -> None:
@@ -243,7 +249,11 @@ class OrientationFilter:
                 self._gap(dt, ax, ay, az)
             else:
                 bx, by, bz = self._b
-                wx, wy, wz = gx - bx, gy - by, gz - bz
+                gp = self._gprev
+                if gp is not None:  # mean of the rates at both ends of the interval
+                    wx, wy, wz = 0.5 * (gx + gp[0]) - bx, 0.5 * (gy + gp[1]) - by, 0.5 * (gz + gp[2]) - bz
+                else:
+                    wx, wy, wz = gx - bx, gy - by, gz - bz
                 n = math.sqrt(wx * wx + wy * wy + wz * wz)
                 if n > 1e-15:
                     h = 0.5 * n * dt
@@ -258,6 +268,8 @@ class OrientationFilter:
                         qw * dz + qx * dy - qy * dx + qz * c,
                     )
                 self._T += dt
+        if p.gyr_midpoint:
+            self._gprev = (gx, gy, gz)
 
         # rest detector: deviations from first-order low-pass filters, held for rest_min_s
         lp = self._lp
@@ -290,12 +302,28 @@ class OrientationFilter:
             tx = 2.0 * (qy * az - qz * ay)
             ty = 2.0 * (qz * ax - qx * az)
             tz = 2.0 * (qx * ay - qy * ax)
+            vx = ax + qw * tx + qy * tz - qz * ty
+            vy = ay + qw * ty + qz * tx - qx * tz
+            vz = az + qw * tz + qx * ty - qy * tx
             acc = self._acc
-            acc[0] += ax + qw * tx + qy * tz - qz * ty
-            acc[1] += ay + qw * ty + qz * tx - qx * tz
-            acc[2] += az + qw * tz + qx * ty - qy * tx
+            acc[0] += vx
+            acc[1] += vy
+            acc[2] += vz
             acc[3] += dev
             self._n_acc += 1
+            if p.acc_lp_tau_s > 0.0:
+                v = self._vlp
+                if self._vlp_ready:
+                    # running mean while younger than tau (warm start), first-order low-pass after
+                    self._vlp_age += dt
+                    k = dt / (min(self._vlp_age, p.acc_lp_tau_s) + 1e-12)
+                    v[0] += k * (vx - v[0])
+                    v[1] += k * (vy - v[1])
+                    v[2] += k * (vz - v[2])
+                else:
+                    v[:] = [vx, vy, vz]
+                    self._vlp_ready = True
+                    self._vlp_age = 0.0
         if self._T >= p.update_period_s - 1e-9:  # tolerance: a period of k equal steps closes on step k
             self._covariance_step()
         return True
@@ -344,6 +372,7 @@ class OrientationFilter:
             P[0, 0] = P[1, 1] = p.init_att_std_rad**2
         self.kf.P = P
         self._rest_time = 0.0
+        self._vlp_ready = False
         self._R0 = quat_to_matrix(self._q)
         self._clear_period()
 
@@ -361,7 +390,10 @@ class OrientationFilter:
             acc = self._acc
             inv_n = 1.0 / self._n_acc
             g = p.gravity_m_s2
-            zg = (acc[0] * inv_n / g, acc[1] * inv_n / g)
+            if p.acc_lp_tau_s > 0.0:
+                zg = (self._vlp[0] / g, self._vlp[1] / g)
+            else:
+                zg = (acc[0] * inv_n / g, acc[1] * inv_n / g)
             # motion intensity: slow low-pass of the mean |‖a‖ − g|, so the weights do not follow the
             # phase of an oscillating acceleration (which would bias the average)
             k = T / (p.acc_dev_tau_s + T)
@@ -369,6 +401,8 @@ class OrientationFilter:
             dev = self._intensity - p.acc_dev_deadzone_m_s2
             sd = p.acc_dir_std_rest if self.at_rest else p.acc_dir_std
             var = sd * sd + (p.acc_dev_gain * dev / g) ** 2 if dev > 0.0 else sd * sd
+            if p.acc_lp_tau_s > 0.0 and self._vlp_age < p.acc_lp_tau_s:
+                var *= p.acc_lp_tau_s / max(self._vlp_age, T)  # a young low-pass has averaged less
         if self.at_rest:
             # bias pseudo-measurement ω_lp − b = δb, stacked with the gravity update when there is one
             lp, b = self._lp, self._b
@@ -386,6 +420,13 @@ class OrientationFilter:
         if x.any():
             dq = quat_from_rotvec(float(x[0, 0]), float(x[1, 0]), float(x[2, 0]))
             q = quat_mul(dq, self._q)
+            if self._vlp_ready:  # the low-passed nav-frame accelerations turn with the correction
+                v = self._vlp
+                dw, dx, dy, dz = dq
+                tx, ty = 2.0 * (dy * v[2] - dz * v[1]), 2.0 * (dz * v[0] - dx * v[2])
+                tz = 2.0 * (dx * v[1] - dy * v[0])
+                v[:] = [v[0] + dw * tx + dy * tz - dz * ty, v[1] + dw * ty + dz * tx - dx * tz,
+                        v[2] + dw * tz + dx * ty - dy * tx]
             b = self._b
             self._b = (b[0] + float(x[3, 0]), b[1] + float(x[4, 0]), b[2] + float(x[5, 0]))
             kf.x = np.zeros((6, 1))

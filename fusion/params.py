@@ -19,14 +19,23 @@ class FusionParams:
     Attributes:
         gravity_m_s2: magnitude of gravity used to judge accelerometer readings, m/s².
         update_period_s: sensor time between covariance propagations and gravity updates, s. The
-            quaternion is integrated at every sample; the accelerometer is averaged in the nav frame
-            over this period and used once.
+            quaternion is integrated at every sample (closed form).
+        gyr_midpoint: True: the rate over a sample interval is the mean of the two samples bounding it
+            (second-order accurate for gyroscopes that sample the instantaneous rate, like the simulator's,
+            and symmetric under time reversal for the smoother). False: the rate of the sample that
+            closes the interval (for gyroscopes that report the mean rate since the previous sample).
         gyr_noise_rad_s: gyroscope white-noise density, rad/s/√Hz (angle random walk).
         bias_walk_rad_s2: gyroscope bias random-walk density while moving, rad/s²/√Hz.
         bias_walk_rest_rad_s2: bias random-walk density while at rest, rad/s²/√Hz.
-        acc_dir_std: one-sigma noise of the averaged gravity direction per update while moving
-            (dimensionless, ≈ rad). Large values make the inclination follow the gyroscope longer.
+        acc_dir_std: one-sigma noise per update of the horizontal components of the gravity measurement
+            ``lowpass(R(q) a) / g`` while moving (dimensionless, ≈ rad). Larger values make the
+            inclination follow the gyroscope longer.
         acc_dir_std_rest: the same while the sensor is at rest.
+        acc_lp_tau_s: time constant of the nav-frame low-pass of ``R(q) a`` that forms the gravity
+            measurement, s; its state turns with every attitude correction. Linear accelerations
+            average out over it (velocity stays bounded). 0 uses the plain mean over each update period.
+            Defaults tuned on BROAD (inclination RMSE against VQF, see ``python -m kinestream.bench
+            fusion``).
         acc_dev_gain: while moving vigorously the gravity-direction noise grows by
             ``acc_dev_gain · (I − acc_dev_deadzone_m_s2) / g`` (added in quadrature), where the motion
             intensity ``I`` is a low-pass (time constant ``acc_dev_tau_s``) of ``|‖a‖ − g|``.
@@ -57,19 +66,21 @@ class FusionParams:
 
     gravity_m_s2: float = GRAVITY
     update_period_s: float = 0.02
+    gyr_midpoint: bool = True
     gyr_noise_rad_s: float = 0.004
-    bias_walk_rad_s2: float = 1e-4
+    bias_walk_rad_s2: float = 2e-4
     bias_walk_rest_rad_s2: float = 2e-5
-    acc_dir_std: float = 0.3
+    acc_dir_std: float = 0.05
     acc_dir_std_rest: float = 0.02
+    acc_lp_tau_s: float = 3.0
     acc_dev_gain: float = 1.0
-    acc_dev_deadzone_m_s2: float = 15.0
+    acc_dev_deadzone_m_s2: float = 20.0
     acc_dev_tau_s: float = 2.0
     acc_reject_m_s2: float = math.inf
     rest_tau_s: float = 0.5
     rest_gyr_dev_rad_s: float = math.radians(2.0)
     rest_acc_dev_m_s2: float = 0.5
-    rest_gyr_max_rad_s: float = math.radians(6.0)
+    rest_gyr_max_rad_s: float = math.radians(3.0)
     rest_min_s: float = 1.0
     rest_bias_std_rad_s: float = math.radians(0.2)
     init_att_std_rad: float = math.radians(2.0)

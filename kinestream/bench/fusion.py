@@ -2,8 +2,8 @@
 
 ``python -m kinestream.bench fusion [--quick] [--broad DIR] [--seeds 1 2 3] [--duration S]``
 
-Cases: simulator runs with truth (walking, home, calibration; several seeds; all seven IMUs of a run
-pooled) when :func:`kinestream.sim.simulate` is available, and the BROAD trials (one real IMU with
+Cases: simulator runs with truth (treadmill, home, calibration; several seeds; all seven IMUs of a
+run pooled) when :func:`kinestream.sim.simulate` is available, and the BROAD trials (one real IMU with
 optical truth, evaluated on the ``movement`` mask). Metrics per case and method:
 
 * inclination RMSE, degrees: angle between the true and the estimated gravity direction in the sensor
@@ -33,13 +33,14 @@ from kinestream.fusion import FusionParams, run_batch
 log = logging.getLogger(__name__)
 
 DEFAULT_BROAD = Path(__file__).resolve().parents[2].parent / "shared" / "realdata" / "broad"
-SIM_KINDS = ("walking", "home", "calibration")
+SIM_KINDS = ("treadmill", "home", "calibration")
 
 
 @dataclass
 class Case:
     """One IMU stream with truth: t_s (N,), acc (N, 3) m/s², gyr (N, 3) rad/s, q_true (N, 4) sensor → nav
-    (w, x, y, z; NaN rows where the truth is missing), mask (N,) bool of samples to evaluate."""
+    (w, x, y, z; NaN rows where the truth is missing), mask (N,) bool of samples to evaluate, flags (N,)
+    SampleFlag bits or None (only our filter reads them)."""
 
     group: str
     name: str
@@ -48,12 +49,13 @@ class Case:
     gyr: np.ndarray
     q_true: np.ndarray
     mask: np.ndarray
+    flags: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------------------- methods
 def _ours(params: FusionParams | None, smooth: bool) -> Callable[[Case], np.ndarray]:
     def run(c: Case) -> np.ndarray:
-        return run_batch(c.t_s, c.acc, c.gyr, params=params, smooth=smooth).q_wxyz
+        return run_batch(c.t_s, c.acc, c.gyr, params=params, smooth=smooth, flags=c.flags).q_wxyz
 
     return run
 
@@ -173,14 +175,17 @@ def sim_cases(seeds: list[int], duration_s: float) -> Iterator[Case]:
         log.warning("kinestream.sim.simulate is not available: simulator cases skipped")
         return
     from kinestream.conventions import SEGMENTS
+    from kinestream.records import SampleFlag
 
     for kind in SIM_KINDS:
         for seed in seeds:
             res = simulate(kind, duration_s, seed)
             for seg in SEGMENTS:
-                s = res.imu[seg]
-                yield Case(f"sim/{kind}", f"{kind}/s{seed}/{seg}", np.asarray(s.t_s), np.asarray(s.acc),
-                           np.asarray(s.gyr), np.asarray(s.q_true), np.ones(len(s.t_s), dtype=bool))
+                s = res.segments[seg]
+                flags = np.where(s.clip != 0, int(SampleFlag.SATURATED), 0)
+                yield Case(f"sim/{kind}", f"{kind}/s{seed}/{seg}", np.asarray(s.t_s), np.asarray(s.acc_m_s2),
+                           np.asarray(s.gyr_rad_s), np.asarray(res.truth.imu_q[seg]),
+                           np.ones(len(s.t_s), dtype=bool), flags)
 
 
 # ---------------------------------------------------------------------------- main

@@ -185,13 +185,18 @@ def test_batch_equals_streaming_exactly():
 def _moving_case(seed: int = 2):
     t = np.arange(int(40.0 * FS)) / FS
 
+    def envelope(tt):  # 7 s moving, 3 s still, with smooth 0.5 s ramps (no rate steps)
+        u = tt % 10.0
+        ramp = min(u / 0.5, 1.0, max((7.0 - u) / 0.5, 0.0))
+        return 0.5 - 0.5 * math.cos(math.pi * ramp)
+
     def w(tt):
-        s = 1.0 if (tt % 10.0) < 7.0 else 0.0  # 7 s moving, 3 s still
+        s = envelope(tt)
         return s * np.array([1.5 * math.sin(1.3 * tt), 1.0 * math.sin(0.7 * tt + 1.0),
                              0.8 * math.cos(0.9 * tt)])
 
     def a(tt):
-        s = 1.0 if (tt % 10.0) < 7.0 else 0.0
+        s = envelope(tt)
         return s * np.array([3.0 * math.sin(6.0 * tt), 2.0 * math.cos(5.0 * tt), 2.0 * math.sin(7.0 * tt)])
 
     return t, *synth(t, w, Rotation.identity(), bias=np.radians([0.8, -0.5, 0.6]), acc_nav=a,
