@@ -36,11 +36,13 @@ def _register_all() -> None:
     from kinestream.cli import capture_tools_live as _capture_tools_live
     from kinestream.cli import estimate as _estimate
     from kinestream.cli import evaluate as _evaluate
+    from kinestream.cli import export as _export
     from kinestream.cli import monitor as _monitor
     from kinestream.cli import run as _run
     from kinestream.cli import simulate as _simulate
 
-    for module in (_evaluate, _monitor, _capture_tools_live, _simulate, _capture_tools, _estimate, _run):
+    for module in (_evaluate, _monitor, _capture_tools_live, _simulate, _capture_tools, _estimate, _run,
+                   _export):
         module.register(app)
 
 
