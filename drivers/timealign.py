@@ -203,6 +203,29 @@ class TimeAligner:
             ck.pending.append(sample)
         return out
 
+    def push_many(self, samples: list[ImuSample], host_ns: int, clock: str) -> list[ImuSample]:
+        """Add the samples completed by one read (same host arrival, same clock); as :meth:`push`.
+
+        Within one read the last sample has the smallest host-minus-device offset, so it alone can
+        lower the envelope: the common case (aligned clock, no flags) costs one fit update per read.
+        """
+        ck = self._clocks.get(clock)
+        if (
+            ck is None or not ck.mappable or ck.pending or self._ref_clock is None or not samples
+            or any(s.flags and s.flags & _JUMP for s in samples)
+        ):
+            out: list[ImuSample] = []
+            for s in samples:
+                out += self.push(s, host_ns, clock)
+            return out
+        ck.samples += len(samples)
+        out = []
+        if ck.fit.add(samples[-1].t_device_s, host_ns * 1e-9):
+            self._after_refit(ck, out)
+        m = self._map
+        out += [m(ck, s) for s in samples]
+        return out
+
     def flush(self) -> list[ImuSample]:
         """Release every buffered sample (end of stream), with the best mapping available.
 

@@ -160,11 +160,7 @@ class PortSet:
         samples = p.decoder.feed(data)
         if not samples:
             return samples
-        push = self.aligner.push
-        out: list[ImuSample] = []
-        for s in samples:
-            out += push(s, host_ns, p.clock)
-        return out
+        return self.aligner.push_many(samples, host_ns, p.clock)
 
     def flush(self) -> list[ImuSample]:
         """End of stream: what the decoders and the aligner still hold."""

@@ -5,7 +5,8 @@ For Xbus (7 ports) and khub (1 port) it reports samples/s, MB/s and CPU µs per 
 share of one core needed for 7 × 200 Hz live (goal < 2 %). Uses the shared reference recordings
 when ``../shared`` is present, otherwise synthesised byte streams. Prints a table; asserts nothing.
 
-Options: ``--seconds S`` (data per protocol, default 30), ``--synthetic`` (ignore ../shared).
+Options: ``--seconds S`` (data per protocol, default 30), ``--repeat N`` (best of N runs, default 3),
+``--synthetic`` (ignore ../shared).
 """
 
 from __future__ import annotations
@@ -125,6 +126,7 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m kinestream.bench drivers",
                                  description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="seconds of data per protocol")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per stage; the fastest is reported")
     ap.add_argument("--synthetic", action="store_true", help="use synthesised bytes even if ../shared exists")
     args = ap.parse_args(argv)
     print(f"{'protocol':8} {'data':14} {'stage':16} {'samples':>8} {'samples/s':>11} {'MB/s':>7} "
@@ -133,15 +135,18 @@ def main(argv: list[str]) -> int:
         for protocol in ("xbus", "khub"):
             name, ports, records = _load(protocol, args.seconds, args.synthetic)
             nbytes = sum(len(r.data) for r in records)
-            t0 = time.process_time()
-            n = _decode_only(ports, records)
-            dt = time.process_time() - t0
-            rows = [("decode", n, dt)]
-            n2, dt2 = _source_run(ports, records, Path(tmp), protocol)
-            rows.append(("decode+align", n2, dt2))
+            best = []
+            for _ in range(args.repeat):
+                t0 = time.process_time()
+                n = _decode_only(ports, records)
+                best.append(time.process_time() - t0)
+            rows = [("decode", n, min(best))]
+            runs = [_source_run(ports, records, Path(tmp), f"{protocol}{k}") for k in range(args.repeat)]
+            rows.append(("decode+align", runs[0][0], min(r[1] for r in runs)))
             for stage, count, secs in rows:
                 per = secs / max(count, 1)
                 print(f"{protocol:8} {name:14} {stage:16} {count:8d} {count / secs:11.0f} "
                       f"{nbytes / secs / 1e6:7.2f} {per * 1e6:9.2f} {100 * per * LIVE_RATE:16.2f}")
-    print("CPU time (process_time); 'decode+align' includes reading the capture file and the merge.")
+    print(f"CPU time (process_time), best of {args.repeat}; 'decode+align' includes reading the capture "
+          "file and the merge.")
     return 0
