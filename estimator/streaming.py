@@ -90,7 +90,11 @@ class StreamingOptions:
 
     Attributes:
         samples_per_keyframe: grid steps per keyframe (200 Hz: 20 → 10 keyframes/s).
-        lag_s: fixed-lag window; refined angles leave it about ``lag_s`` after their time.
+        lag_s: fixed-lag window; refined angles leave it between ``lag_s`` and ``lag_s +
+            marginalize_every_s`` after their time.
+        marginalize_every_s: keyframes are marginalised in blocks of this length (their keys share
+            one timestamp): with iSAM2 a marginalisation re-eliminates the whole window (the oldest
+            keyframe sits at the far end of the chain), so it is done once per block, not per keyframe.
         init_s: warm-up buffer when vectors and axes are known (heading alignment only).
         selfcal_s: warm-up buffer for a self-calibration (batch identification of vectors and axes).
         converge_s: streaming time after which a self-calibration counts as ``calibrated``.
@@ -112,15 +116,16 @@ class StreamingOptions:
 
     samples_per_keyframe: int = 20
     lag_s: float = 2.0
+    marginalize_every_s: float = 2.0
     init_s: float = 8.0
     selfcal_s: float = 30.0
     converge_s: float = 120.0
     reanchor_s: float = 120.0
     live_every: int = 2
-    relinearize_threshold: float = 0.05
-    relinearize_skip: int = 1
+    relinearize_threshold: float = 0.2
+    relinearize_skip: int = 10
     extra_iterations: int = 0
-    quality_every_s: float = 2.0
+    quality_every_s: float = 5.0
     observability_s: float = 2.0
     observability_ratio: float = 0.25
     pose_prior_tilt_sigma: float = 0.02
@@ -222,6 +227,7 @@ class _Keyframe:
     step_index: int  # index of the grid step in the step buffer numbering
     R_fused: np.ndarray  # (7, 3, 3)
     D: np.ndarray | None = None  # (7, 3, 3) latest correction estimate
+    stamp: float = math.nan  # smoother timestamp of its keys (start of its marginalisation block)
 
 
 class StreamingEstimator:
@@ -467,6 +473,11 @@ class StreamingEstimator:
         self._k += 1
         k = self._k
         kf = _Keyframe(k, step.t_s, idx, step.R_fused.copy())
+        block = self.opts.marginalize_every_s
+        if self._kfs and block > 0 and step.t_s - self._kfs[-1].stamp < block:
+            kf.stamp = self._kfs[-1].stamp
+        else:
+            kf.stamp = step.t_s
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         ts = gtsam.FixedLagSmootherKeyTimestampMap()
@@ -493,11 +504,12 @@ class StreamingEstimator:
             values.insert(K.vel(seg, k), np.asarray(v_prev[i], float))
             values.insert(K.angvel(seg, k), step.gyr[i] - self._bias[i])
             for key in (K.pose(seg, k), K.vel(seg, k), K.angvel(seg, k)):
-                ts.insert((key, step.t_s))
+                ts.insert((key, kf.stamp))
         add_keyframe_factors(graph, k, {s: step.gyr[i] for i, s in enumerate(SEGMENTS)}, self.opts.model)
         # weak prior on the pelvis velocity: the common velocity of all IMUs is a gauge that only the
         # first keyframe's prior fixes; without it the window becomes ill-conditioned after a while
-        graph.add(gtsam.PriorFactorVector(K.vel("pelvis", k), np.zeros(3), iso(3, self.opts.velocity_gauge_sigma)))
+        graph.add(gtsam.PriorFactorVector(K.vel("pelvis", k), np.zeros(3),
+                                          iso(3, self.opts.velocity_gauge_sigma)))
         if first:
             self._add_anchor(graph, values, k, v_prev)
         else:
@@ -506,7 +518,7 @@ class StreamingEstimator:
             ts.insert((key, step.t_s))
         # keyframes about to leave the window: read their final estimate and refine their steps
         horizon = step.t_s - self.opts.lag_s
-        while self._kfs and self._kfs[0].t_s < horizon:
+        while self._kfs and self._kfs[0].stamp < horizon:
             old = self._kfs.popleft()
             self._read_estimate(old)
             out += self._refine_up_to(old)

@@ -7,8 +7,8 @@ for real-time replay). Data flow one way through typed records: ``ImuSample`` �
 :class:`~kinestream.grid.RawStep` → :class:`~kinestream.estimator.streaming.GridStep` →
 :class:`~kinestream.records.JointAngles` → every :class:`~kinestream.listeners.Listener`.
 
-Per stage (``drivers`` = reading/decoding/aligning, ``fusion`` = grid + orientation filters,
-``smoother``, ``output`` = listeners) the processing time is accumulated, so the real-time factor
+Per stage (``drivers`` = reading/decoding/aligning and the grid, ``fusion`` = orientation filters,
+``smoother``, ``output`` = listeners) the processing (CPU) time is accumulated, so the real-time factor
 (processing time / data time) of each stage is known; the live and refined latencies (sample
 arrival → angles handed to the listeners, monotonic clock) are kept in sliding windows. A health
 snapshot goes to the listeners every ``health_every_s`` (wall time), and the estimator's static
@@ -45,7 +45,9 @@ class PipelineStats:
     Attributes:
         samples: IMU samples read. steps: grid steps. live / refined: angle records emitted.
         data_s: output time covered, s. wall_s: wall time of the run, s.
-        stage_s: processing time per stage, s (see module docstring).
+        stage_s: processing time per stage, s: CPU time of the pipeline thread (GTSAM is built
+            without threads here), so other processes sharing the core do not inflate it.
+        cpu_s: CPU time of the whole process (all threads, e.g. the Zenoh worker), s.
         latency_ms: live/refined latency percentiles, ms.
         stopped: the run ended on a stop request (Ctrl-C / SIGTERM) rather than end of data.
         calibration: final calibration state.
@@ -57,6 +59,7 @@ class PipelineStats:
     refined: int = 0
     data_s: float = 0.0
     wall_s: float = 0.0
+    cpu_s: float = 0.0
     stage_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     latency_ms: dict[str, float | None] = field(default_factory=dict)
     stopped: bool = False
@@ -105,6 +108,7 @@ class Pipeline:
         self._ready_sent = False
         self._watchdog = Watchdog()
         self._process = None
+        self._start_mono = time.monotonic()
         self.last_health: dict | None = None
         self._arrivals: collections.deque[tuple[float, float]] = collections.deque(maxlen=200_000)
 
@@ -112,8 +116,10 @@ class Pipeline:
     def run(self) -> PipelineStats:
         """Process until the source ends or :attr:`stop` is set; flush everything; return stats."""
         st = self.stats
-        pc = time.perf_counter
-        wall0 = pc()
+        pc = time.thread_time
+        wall0 = time.perf_counter()
+        cpu0 = time.process_time()
+        self._start_mono = time.monotonic()
         next_health = time.monotonic() + self.health_every_s
         try:
             self._process = ProcessMeter()
@@ -154,7 +160,8 @@ class Pipeline:
             close = getattr(self.source, "close", None)
             if close is not None:
                 close()
-            st.wall_s = pc() - wall0
+            st.wall_s = time.perf_counter() - wall0
+            st.cpu_s = time.process_time() - cpu0
             st.latency_ms = {**self.live_latency.percentiles_ms("live_"),
                              **self.refined_latency.percentiles_ms("refined_")}
             st.calibration = self.estimator.state.value
@@ -162,7 +169,7 @@ class Pipeline:
 
     def _process_steps(self, raw) -> None:
         st = self.stats
-        pc = time.perf_counter
+        pc = time.thread_time
         for r in raw:
             t0 = pc()
             fused = self.fusion.update(r)
@@ -239,7 +246,7 @@ class Pipeline:
             sensors = {seg: {"connected": bool(d.get("connected", True)), "rate_hz": d.get("rate_hz"),
                              "errors": int(d.get("checksum_errors", 0) or 0)} for seg, d in src_stats.items()}
         return health_snapshot(
-            uptime_s=st.wall_s if st.wall_s else 0.0, calibration=est.state, stages=stages,
+            uptime_s=time.monotonic() - self._start_mono, calibration=est.state, stages=stages,
             latency_ms={**self.live_latency.percentiles_ms("live_"),
                         **self.refined_latency.percentiles_ms("refined_")},
             dropped={"samples": self.grid.skipped, "stale_steps": self.grid.stale_steps},

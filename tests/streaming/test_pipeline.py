@@ -1,0 +1,129 @@
+"""Pipeline wiring: a recording through grid, fusion, smoother and listeners into an angle CSV."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from kinestream.angles_file import read_angle_csv
+from kinestream.conventions import ANGLE_COLUMNS, TABLE_COLUMNS
+from kinestream.estimator.streaming import StreamingEstimator
+from kinestream.evaluate import angle_errors
+from kinestream.listeners import QUALITY_COLUMNS, CallbackListener, CsvListener
+from kinestream.pacing import paced, parse_speed
+from kinestream.pipeline import Pipeline
+from kinestream.records import CalibrationState, ImuSample
+from kinestream.sources import open_recording
+from kinestream.state_store import StateStore
+
+
+@pytest.fixture(scope="module")
+def replay_run(sim_treadmill, tmp_path_factory):
+    """One self-calibrating replay of the simulated recording: (stats, csv path, records, health)."""
+    from kinestream.estimator.streaming import StreamingOptions
+
+    out = tmp_path_factory.mktemp("run")
+    records, health = [], []
+    est = StreamingEstimator(StreamingOptions(selfcal_s=5.0, quality_every_s=3.0))
+    csv = CsvListener(out / "angles.csv")
+    pipe = Pipeline(open_recording(sim_treadmill / "recording.kcap"), est,
+                    [csv, CallbackListener(records.append, health.append)],
+                    state_store=StateStore(out / "state"), health_every_s=0.5)
+    stats = pipe.run()
+    return stats, csv.path, records, health, out
+
+
+def test_angle_file_has_every_column_and_monotonic_time(replay_run):
+    stats, path, records, _, _ = replay_run
+    with open(path, encoding="utf-8") as f:
+        header = f.readline().strip().split(",")
+    assert header == list(TABLE_COLUMNS) + list(QUALITY_COLUMNS)
+    t, a = read_angle_csv(path)
+    refined = [r for r in records if r.stage == "refined"]
+    assert len(t) == len(refined) == stats.refined
+    assert np.all(np.diff(t) > 0)
+    # the refined stream covers the whole recording at the pelvis rate (200 Hz), warm-up included
+    assert t[0] < 0.05 and t[-1] > 13.9
+    assert abs(len(t) / (t[-1] - t[0]) - 200.0) < 2.0
+    assert np.all(np.isfinite(a))
+
+
+def test_angles_are_sensible_against_truth(replay_run, sim_treadmill):
+    _, path, _, _, _ = replay_run
+    t, a = read_angle_csv(path)
+    tt, truth = read_angle_csv(sim_treadmill / "truth.csv")
+    errs = {e.column: e for e in angle_errors(t, a, tt, truth)}
+    # sagittal angles of walking: a working smoother is within a few degrees (relative RMSE);
+    # a wiring error (wrong segment, sign or time base) gives tens of degrees
+    for col in ("hip_flexion_r", "hip_flexion_l", "knee_flexion_r", "knee_flexion_l",
+                "ankle_dorsiflexion_r", "ankle_dorsiflexion_l"):
+        assert errs[col].rel_rmse < 4.0, errs[col]
+    assert np.nanmax(np.abs(a[:, ANGLE_COLUMNS.index("knee_flexion_r")])) < 90.0
+
+
+def test_live_and_refined_stages_quality_and_state(replay_run):
+    stats, _, records, health, out = replay_run
+    live = [r for r in records if r.stage == "live"]
+    refined = [r for r in records if r.stage == "refined"]
+    assert live and refined
+    assert np.all(np.diff([r.t_s for r in live]) > 0)
+    # self-calibration path: provisional state reported in every record and in health
+    assert {r.calibration for r in refined} == {CalibrationState.PROVISIONAL}
+    assert stats.calibration == "provisional"
+    assert health and health[-1]["calibration"] == "provisional"
+    assert set(health[-1]["stages"]) == {"drivers", "fusion", "smoother", "output"}
+    # marginal std: finite and in a plausible range once computed
+    std = np.array([r.std_deg for r in refined[-200:]])
+    assert np.all(np.isfinite(std)) and np.all(std > 0.0) and np.all(std < 30.0)
+    # knee DOFs are always observable (hinge + joint centre), flags are booleans per DOF
+    obs = np.array([r.observable for r in refined[-200:]])
+    assert obs.shape == (200, 18) and obs[:, ANGLE_COLUMNS.index("knee_flexion_r")].all()
+    # live latency measured (in-process replay at max speed)
+    assert stats.latency_ms["live_p50"] is not None
+    # state persisted at the end
+    doc = StateStore(out / "state").load()
+    assert doc is not None and doc["state"] == "provisional" and len(doc["vectors_m"]) == 12
+
+
+def test_refined_matches_live_closely_on_the_same_steps(replay_run):
+    _, _, records, _, _ = replay_run
+    live = {round(r.t_s, 4): r.angles_deg for r in records if r.stage == "live" and r.t_s > 6.0}
+    ref = {round(r.t_s, 4): r.angles_deg for r in records if r.stage == "refined" and r.t_s > 6.0}
+    common = sorted(set(live) & set(ref))
+    assert len(common) > 500
+    d = np.array([live[t] - ref[t] for t in common])
+    knee = ANGLE_COLUMNS.index("knee_flexion_r")
+    # the two stages come from the same smoother: they differ by the window's refinement only
+    assert np.sqrt(np.mean(d[:, knee] ** 2)) < 3.0
+
+
+def _sample(t: float) -> ImuSample:
+    return ImuSample("pelvis", t, t, np.zeros(3), np.zeros(3), 0)
+
+
+def test_pacing_releases_at_real_time():
+    now = [0.0]
+    slept = []
+
+    def clock():
+        return now[0]
+
+    def sleep(dt):
+        slept.append(dt)
+        now[0] += dt
+
+    out = list(paced((_sample(t) for t in (10.0, 10.5, 11.0, math.nan, 12.0)), 2.0, clock, sleep))
+    assert len(out) == 5
+    assert slept == pytest.approx([0.25, 0.25, 0.5])
+    assert list(paced((_sample(t) for t in (0.0, 5.0)), None, clock, sleep))[1].t_s == 5.0
+    assert len(slept) == 3
+
+
+def test_parse_speed():
+    assert parse_speed("max") is None
+    assert parse_speed("1.0") == 1.0
+    for bad in ("fast", "0", "-1", "nan"):
+        with pytest.raises(ValueError):
+            parse_speed(bad)
