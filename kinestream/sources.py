@@ -473,10 +473,17 @@ def load_recording(path: str | os.PathLike, segment_map: dict[str, str] | None =
     return Recording(segments=segments, stats=src.stats, path=Path(path), meta=meta)
 
 
+def _rate(n: int, t0: float | None, t1: float | None) -> float:
+    if n < 2 or t0 is None or t1 is None or not t1 > t0:
+        return math.nan
+    return (n - 1) / (t1 - t0)
+
+
 def inspect_recording(path: str | os.PathLike, segment_map: dict[str, str] | None = None) -> dict:
     """Read a recording once and summarise it per segment (JSON-serialisable dict).
 
-    Per segment: ``samples``, ``rate_hz`` (on the output time base), ``duration_s``, ``first_s`` /
+    Per segment: ``samples``, ``rate_hz`` (on the output time base), ``device_rate_hz`` (samples per
+    second of the device's own clock), ``duration_s``, ``first_s`` /
     ``last_s`` (output time, s), the source counters (``dropped_bytes``, ``bad_checksums``,
     ``counter_gaps``, ``duplicates`` ...) and, for captures, the clock estimate against the pelvis clock
     (``drift_ppm``, ``offset_s`` = output time of the device's first sample).
@@ -484,6 +491,8 @@ def inspect_recording(path: str | os.PathLike, segment_map: dict[str, str] | Non
     src = open_recording(path, segment_map=segment_map)
     first: dict[str, float] = {}
     last: dict[str, float] = {}
+    first_dev: dict[str, float] = {}
+    last_dev: dict[str, float] = {}
     count: dict[str, int] = dict.fromkeys(src.segments, 0)
     dup = int(SampleFlag.DUPLICATE)
     with src:
@@ -493,7 +502,9 @@ def inspect_recording(path: str | os.PathLike, segment_map: dict[str, str] | Non
             seg = s.segment
             if seg not in first:
                 first[seg] = s.t_s
+                first_dev[seg] = s.t_device_s
             last[seg] = s.t_s
+            last_dev[seg] = s.t_device_s
             count[seg] += 1
     stats = src.stats
     segments = {}
@@ -504,6 +515,7 @@ def inspect_recording(path: str | os.PathLike, segment_map: dict[str, str] | Non
         d = {
             "samples": n,
             "rate_hz": (n - 1) / dur if n > 1 and dur > 0 else math.nan,
+            "device_rate_hz": _rate(n, first_dev.get(seg), last_dev.get(seg)),
             "duration_s": dur,
             "first_s": t0,
             "last_s": t1,

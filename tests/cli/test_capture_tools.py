@@ -20,6 +20,7 @@ def test_inspect_json_on_shared_recording(recordings_dir):
     assert list(out["segments"]) == list(SEGMENTS)
     for seg, d in out["segments"].items():
         assert abs(d["rate_hz"] - 200.0) < 0.05, seg
+        assert abs(d["device_rate_hz"] - 200.0) < 1e-6, seg  # nominal on the device's own clock
         assert d["duration_s"] > 179.0
         for key in ("dropped_bytes", "bad_checksums", "counter_gaps", "duplicates"):
             assert d[key] == 0, (seg, key)
