@@ -22,6 +22,7 @@ from kinestream.estimator import keys as K
 from kinestream.estimator.factors_angvel import angvel_factor
 from kinestream.estimator.factors_hinge import hinge_factor
 from kinestream.estimator.factors_joint import joint_centre_factor
+from kinestream.estimator.factors_keyframe import angvels_factor, hinges_factor, joint_centres_factor
 from kinestream.estimator.factors_segment import (
     axis_angle_factor,
     equality_factor,
@@ -39,7 +40,9 @@ class ModelOptions:
     """Structure of the graph.
 
     Attributes:
-        samples_per_keyframe: IMU samples preintegrated per keyframe (200 Hz data: 20 → 10 Hz).
+        samples_per_keyframe: IMU samples preintegrated per keyframe (200 Hz data: 40 → 5 Hz).
+        merged: evaluate each per-keyframe factor family in one vectorised call
+            (:mod:`~kinestream.estimator.factors_keyframe`; same residuals, ~3× faster).
         hip_hinge: loose hip hinge with one shared pelvis axis (paper augmentation 2).
         ankle_hinge: loose ankle hinge.
         segment_factors: length priors, one-sided limits, left/right equality, knee axis angle.
@@ -47,7 +50,8 @@ class ModelOptions:
         noise: all noise values.
     """
 
-    samples_per_keyframe: int = 20
+    samples_per_keyframe: int = 40
+    merged: bool = True
     hip_hinge: bool = True
     ankle_hinge: bool = True
     segment_factors: bool = True
@@ -102,6 +106,9 @@ def add_keyframe_factors(graph: gtsam.NonlinearFactorGraph, k: int, gyr_k: dict[
     n_j = iso(3, nz.joint_centre_sigma)
     n_h = {"knee": iso(4, nz.hinge_sigma_knee), "hip": iso(4, nz.hinge_sigma_hip),
            "ankle": iso(4, nz.hinge_sigma_ankle)}
+    if opts.merged:
+        _add_keyframe_factors_merged(graph, k, gyr_k, opts)
+        return
     for seg in SEGMENTS:
         graph.add(angvel_factor(K.angvel(seg, k), K.bias(seg), gyr_k[seg], n_w))
     for side in ("r", "l"):
@@ -115,6 +122,34 @@ def add_keyframe_factors(graph: gtsam.NonlinearFactorGraph, k: int, gyr_k: dict[
             ap, ad = K.joint_axes(joint, side)
             graph.add(hinge_factor(K.pose(pseg, k), K.angvel(pseg, k), K.pose(dseg, k), K.angvel(dseg, k),
                                    K.axis(ap), K.axis(ad), n_h[joint]))
+
+
+def _joint_keys(k: int, opts: ModelOptions):
+    """(joint name, centre keys, hinge keys or None) of the six joints at keyframe k."""
+    for side in ("r", "l"):
+        for joint, (p, d) in JOINT_SEGMENTS.items():
+            pseg = "pelvis" if p == "pelvis" else f"{p}_{side}"
+            dseg = f"{d}_{side}"
+            vp, vd = K.joint_vectors(joint, side)
+            centre = (K.pose(pseg, k), K.pose(dseg, k), K.vector(vp), K.vector(vd))
+            hinge = None
+            if not (joint == "hip" and not opts.hip_hinge or joint == "ankle" and not opts.ankle_hinge):
+                ap, ad = K.joint_axes(joint, side)
+                hinge = (K.pose(pseg, k), K.angvel(pseg, k), K.pose(dseg, k), K.angvel(dseg, k),
+                         K.axis(ap), K.axis(ad))
+            yield joint, centre, hinge
+
+
+def _add_keyframe_factors_merged(graph: gtsam.NonlinearFactorGraph, k: int, gyr_k: dict[str, np.ndarray],
+                                 opts: ModelOptions) -> None:
+    nz = opts.noise
+    sig = {"knee": nz.hinge_sigma_knee, "hip": nz.hinge_sigma_hip, "ankle": nz.hinge_sigma_ankle}
+    graph.add(angvels_factor([(K.angvel(s, k), K.bias(s), gyr_k[s]) for s in SEGMENTS], nz.angvel_sigma))
+    joints = list(_joint_keys(k, opts))
+    graph.add(joint_centres_factor([c for _, c, _ in joints], nz.joint_centre_sigma))
+    hinges = [(h, sig[j]) for j, _, h in joints if h is not None]
+    if hinges:
+        graph.add(hinges_factor([h for h, _ in hinges], [s for _, s in hinges]))
 
 
 def used_axes(opts: ModelOptions) -> list[str]:
@@ -190,16 +225,21 @@ def chain_positions(R_kf: dict[str, np.ndarray], vectors: dict[str, np.ndarray],
     return p
 
 
-def pelvis_trajectory(t_s: np.ndarray, R_pelvis: np.ndarray, acc_pelvis: np.ndarray) -> np.ndarray:
-    """Initial pelvis IMU positions (N, 3), m: nav acceleration integrated twice with the window mean
-    of acceleration and of velocity removed (steady gait; only a starting point for LM)."""
+def pelvis_trajectory(t_s: np.ndarray, R_pelvis: np.ndarray, acc_pelvis: np.ndarray,
+                      highpass_hz: float = 0.3) -> np.ndarray:
+    """Initial pelvis IMU positions (N, 3), m: nav acceleration integrated twice, each integral
+    high-passed (zero phase) so sensor errors cannot drift; only a starting point for LM."""
+    from scipy.signal import butter, filtfilt
+
+    rate = 1.0 / float(np.median(np.diff(t_s)))
     a = np.einsum("nij,nj->ni", R_pelvis, acc_pelvis) + np.array([0.0, 0.0, -GRAVITY])
-    a -= a.mean(axis=0)
+    if len(t_s) < 50:
+        return np.zeros_like(a)
+    b, c = butter(2, highpass_hz / (0.5 * rate), btype="highpass")
     dt = np.gradient(t_s)[:, None]
-    v = np.cumsum(a * dt, axis=0)
-    v -= v.mean(axis=0)
-    p = np.cumsum(v * dt, axis=0)
-    return p - p.mean(axis=0)
+    a = filtfilt(b, c, a, axis=0)
+    v = filtfilt(b, c, np.cumsum(a * dt, axis=0), axis=0)
+    return filtfilt(b, c, np.cumsum(v * dt, axis=0), axis=0)
 
 
 def initial_states(t_s: np.ndarray, R: dict[str, np.ndarray], acc_pelvis: np.ndarray,

@@ -46,6 +46,7 @@ class SolveOptions:
         rel_tol, abs_tol: LM relative / absolute error-decrease tolerances (paper: 1e-4, 1e-6).
         drift_threshold_deg_s: hip I/E slope above which the drift heuristic restarts, deg/s.
         max_restarts: cap on drift restarts per window.
+        lm_verbosity: GTSAM LM verbosity ("SILENT", "SUMMARY", ...; debugging only, prints to stdout).
     """
 
     window_s: float = 30.0
@@ -55,6 +56,7 @@ class SolveOptions:
     abs_tol: float = 1e-6
     drift_threshold_deg_s: float = 0.05
     max_restarts: int = 3
+    lm_verbosity: str = "SILENT"
 
 
 @dataclass
@@ -80,6 +82,7 @@ class WindowResult:
     iterations: int
     restarts: int
     runtime_s: float
+    cpu_s: float
     hip_rotation_slope_deg_s: tuple[float, float]
     converged: bool
 
@@ -141,6 +144,8 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, opts: SolveOpti
     p.setRelativeErrorTol(opts.rel_tol)
     p.setAbsoluteErrorTol(opts.abs_tol)
     p.setLinearSolverType("MULTIFRONTAL_CHOLESKY")
+    p.setVerbosityLM(opts.lm_verbosity)
+    p.setOrderingType("METIS")
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, p)
     result = opt.optimize()
     return result, opt.iterations(), graph.error(result)
@@ -219,7 +224,7 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
         priors: prior means/sigmas of the statics; None = self-calibration with data-driven priors.
         known: statics to initialise from (e.g. a calibration or the previous window).
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rate = 1.0 / float(np.median(np.diff(data.t_s)))
     gyr_c = {s: data.gyr[s] - data.gyr_bias[s] for s in SEGMENTS}
     bi = init.initialise(data.t_s, data.acc, gyr_c, R_fused, rate,
@@ -253,11 +258,12 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
         _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up)
     R_kf, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up)
     R_full = {s: interpolate_orientations(data.t_s, wg.kf_idx, R_kf[s], bi.R[s]) for s in SEGMENTS}
-    runtime = time.perf_counter() - t0
+    runtime, cpu = time.perf_counter() - t0, time.process_time() - c0
     converged = bool(np.isfinite(err) and err <= err0)
-    log.info("window %.1f-%.1f s: error %.1f -> %.1f in %d iterations, %d drift restarts, %.1f s",
-             data.t_s[0], data.t_s[-1], err0, err, iters, restarts, runtime)
-    return WindowResult(data.t_s, R_full, statics, err0, err, iters, restarts, runtime, slopes, converged)
+    log.info("window %.1f-%.1f s: error %.1f -> %.1f in %d iterations, %d drift restarts, %.1f s wall, "
+             "%.1f s CPU", data.t_s[0], data.t_s[-1], err0, err, iters, restarts, runtime, cpu)
+    return WindowResult(data.t_s, R_full, statics, err0, err, iters, restarts, runtime, cpu, slopes,
+                        converged)
 
 
 def angles_for_window(res: WindowResult, acc_pelvis: np.ndarray | None = None) -> np.ndarray:

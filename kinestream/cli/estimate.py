@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
         recording: Path = typer.Argument(..., help="Calibration task recording (.kcap): hip/knee/ankle "
                                                    "motions in several DOFs."),
         output: Path = typer.Option(..., "-o", "--output", help="Calibration file to write (JSON)."),
-        keyframe_samples: int = typer.Option(20, help="IMU samples preintegrated per keyframe."),
+        keyframe_samples: int = typer.Option(40, help="IMU samples preintegrated per keyframe."),
     ) -> None:
         """Self-calibrate the body model on a calibration task and write the calibration file.
 
@@ -76,7 +76,7 @@ def register(app: typer.Typer) -> None:
         calibration: Path = typer.Option(None, "--calibration", "-c",
                                          help="Calibration file from `kinestream calibrate`."),
         window: float = typer.Option(30.0, help="Window length, s."),
-        keyframe_samples: int = typer.Option(20, help="IMU samples preintegrated per keyframe."),
+        keyframe_samples: int = typer.Option(40, help="IMU samples preintegrated per keyframe."),
     ) -> None:
         """The paper's offline method: windowed LM with calibration priors and the hip I/E drift
         heuristic. Without --calibration the model self-calibrates from the recording (warned).
