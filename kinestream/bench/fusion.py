@@ -53,9 +53,16 @@ class Case:
 
 
 # ---------------------------------------------------------------------------- methods
+#: sensor model per data source: the simulator's gyroscope samples the instantaneous rate (midpoint
+#: integration, the default); BROAD's myon gyroscope behaves like a mean rate over the sample interval
+#: (measured: midpoint integration raises its fast-rotation inclination RMSE from 1.0° to 1.6°).
+GROUP_PARAMS: dict[str, FusionParams] = {"broad": FusionParams(gyr_midpoint=False)}
+
+
 def _ours(params: FusionParams | None, smooth: bool) -> Callable[[Case], np.ndarray]:
     def run(c: Case) -> np.ndarray:
-        return run_batch(c.t_s, c.acc, c.gyr, params=params, smooth=smooth, flags=c.flags).q_wxyz
+        p = params if params is not None else GROUP_PARAMS.get(c.group)
+        return run_batch(c.t_s, c.acc, c.gyr, params=p, smooth=smooth, flags=c.flags).q_wxyz
 
     return run
 
