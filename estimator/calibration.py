@@ -8,6 +8,8 @@ File format ``kinestream-calibration/1`` (JSON, SI units, IMU frames):
  "vectors_m": {"pelvis>hip_r": [x, y, z], ...},      # 12 IMU→joint-centre vectors
  "axes": {"knee_r@thigh_r": [x, y, z], ...},          # unit hinge axes, pointing right
  "pelvis_up": [x, y, z],                              # mean gravity-up in the pelvis IMU frame
+ "pelvis_right": null,                                # or [x, y, z]: hip axis when the hip centres
+                                                      # were not observable (1-DOF hip motion)
  "gyr_bias_rad_s": {"pelvis": [..], ...}, "acc_bias_m_s2": {...},
  "fit": {"converged": true, "error_initial": .., "error_final": .., "iterations": .., "runtime_s": ..},
  "excitation": {"hip_r": {"ratio": .., "well_excited": true}, ...},
@@ -81,6 +83,7 @@ def save_calibration(path: str | os.PathLike, cal: Calibration) -> Path:
         "vectors_m": {n: _vec(v) for n, v in st.vectors.items()},
         "axes": {n: _vec(v) for n, v in st.axes.items()},
         "pelvis_up": _vec(st.pelvis_up),
+        "pelvis_right": None if st.pelvis_right is None else _vec(st.pelvis_right),
         "gyr_bias_rad_s": {s: _vec(v) for s, v in st.gyr_bias.items()},
         "acc_bias_m_s2": {s: _vec(v) for s, v in st.acc_bias.items()},
         "fit": cal.fit,
@@ -130,7 +133,10 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
           for s in SEGMENTS if s in (doc.get("gyr_bias_rad_s") or {})}
     ab = {s: _read_vec(doc, "acc_bias_m_s2", s, path)
           for s in SEGMENTS if s in (doc.get("acc_bias_m_s2") or {})}
-    st = Statics(vectors, axes, up, gb, ab)
+    right = None
+    if doc.get("pelvis_right") is not None:
+        right = _read_vec({"r": {"v": doc["pelvis_right"]}}, "r", "v", path, unit=True)
+    st = Statics(vectors, axes, up, gb, ab, right)
     return Calibration(st, dict(doc.get("fit") or {}), dict(doc.get("excitation") or {}),
                        str(doc.get("source", "")), str(doc.get("created_utc", "")))
 
@@ -162,9 +168,13 @@ def calibrate_arrays(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str,
         t_s, acc, gyr: recording on the common grid (see :func:`kinestream.estimator.solve.common_grid`).
         opts: :class:`kinestream.estimator.solve.SolveOptions` (window length is ignored: one window).
     """
+    from dataclasses import replace
+
     from kinestream.estimator import solve as S
 
-    opts = opts or S.SolveOptions()
+    # the I/E drift heuristic assumes gait (no systematic hip rotation); a calibration task rotates
+    # the hips on purpose, so it is not applied here
+    opts = replace(opts or S.SolveOptions(), max_restarts=0)
     R_f, bg = S.fuse(t_s, acc, gyr)
     data = S.window_data(t_s, acc, gyr, bg, slice(None))
     res = S.solve_window(data, R_f, None, opts)

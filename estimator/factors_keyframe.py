@@ -120,14 +120,15 @@ def hinges_factor(joints: Sequence[tuple[int, int, int, int, int, int]], sigmas_
             Hb = np.array(Hs)[ka]  # (nh, 6, 2)
             J_k = np.stack([np.einsum("ni,nij->nj", m, Hb[:, 0:3, :]),
                             np.einsum("ni,nij->nj", m, Hb[:, 3:6, :])], axis=1)
+            # (half, pose) pairs are unique and fa != fb within a half: plain fancy assignment
             Jx = np.zeros((nh, 2, np_, 6))
-            np.add.at(Jx, (hh, slice(None), fa, slice(0, 3)), J_tha)
-            np.add.at(Jx, (hh, slice(None), fb, slice(0, 3)), J_thb)
+            Jx[hh, :, fa, 0:3] = J_tha
+            Jx[hh, :, fb, 0:3] = J_thb
             Jw = np.zeros((nh, 2, nw, 3))
-            np.add.at(Jw, (hh, slice(None), wa), -Bt)
-            np.add.at(Jw, (hh, slice(None), wb), BtR)
+            Jw[hh, :, wa] = -Bt
+            Jw[hh, :, wb] = BtR
             Jk = np.zeros((nh, 2, na, 2))
-            np.add.at(Jk, (hh, slice(None), ka), J_k)
+            Jk[hh, :, ka] = J_k
             order = np.argsort(half_rows)
             Jx = Jx[order].reshape(4 * nj, np_, 6)
             Jw = Jw[order].reshape(4 * nj, nw, 3)

@@ -78,7 +78,7 @@ class NoiseParams:
     equality_sigma: float = 0.005
     axis_angle_sigma: float = np.radians(8.0)
     bias_acc_sigma: float = 0.3
-    bias_gyr_sigma: float = 0.02
+    bias_gyr_sigma: float = 0.05
     gauge_position_sigma: float = 1e-3
     gauge_yaw_sigma: float = 1e-3
     gauge_tilt_sigma: float = 0.2

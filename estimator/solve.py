@@ -46,6 +46,7 @@ class SolveOptions:
         rel_tol, abs_tol: LM relative / absolute error-decrease tolerances (paper: 1e-4, 1e-6).
         drift_threshold_deg_s: hip I/E slope above which the drift heuristic restarts, deg/s.
         max_restarts: cap on drift restarts per window.
+        lambda_floor: lower bound of the LM damping (LM starts at max(1e-3, floor)).
         lm_verbosity: GTSAM LM verbosity ("SILENT", "SUMMARY", ...; debugging only, prints to stdout).
     """
 
@@ -57,6 +58,7 @@ class SolveOptions:
     drift_threshold_deg_s: float = 0.05
     max_restarts: int = 3
     lm_verbosity: str = "SILENT"
+    lambda_floor: float = 1e-3
 
 
 @dataclass
@@ -68,6 +70,13 @@ class Statics:
     pelvis_up: np.ndarray
     gyr_bias: dict[str, np.ndarray] = field(default_factory=dict)
     acc_bias: dict[str, np.ndarray] = field(default_factory=dict)
+    #: right direction of the pelvis in its IMU frame when the hip centres were not observable (the
+    #: hips moved ~1-DOF): the shared pelvis hip axis; None = use the hip-centre line (Eq. 2).
+    pelvis_right: np.ndarray | None = None
+
+    def frames(self) -> dict[str, np.ndarray]:
+        """Anatomical M of pelvis, thighs and shanks (see :func:`frames.static_frames`)."""
+        return frames.static_frames(self.vectors, self.axes, self.pelvis_up, self.pelvis_right)
 
 
 @dataclass
@@ -136,10 +145,12 @@ def fuse(t_s, acc, gyr) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
 # ----------------------------------------------------------------------------------------- LM
 def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, opts: SolveOptions):
     p = gtsam.LevenbergMarquardtParams()
-    p.setlambdaInitial(1e-3)
+    p.setlambdaInitial(max(1e-3, opts.lambda_floor))
     p.setlambdaFactor(10.0)
     p.setlambdaUpperBound(1e25)
-    p.setlambdaLowerBound(1e-10)
+    # damping floor: the weakly observable directions (vector components along a hinge axis, hip
+    # centres in gait) make nearly undamped steps overshoot, and each rejected step costs a solve
+    p.setlambdaLowerBound(opts.lambda_floor)
     p.setMaxIterations(opts.max_iterations)
     p.setRelativeErrorTol(opts.rel_tol)
     p.setAbsoluteErrorTol(opts.abs_tol)
@@ -151,14 +162,17 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, opts: SolveOpti
     return result, opt.iterations(), graph.error(result)
 
 
-def _extract(values: gtsam.Values, kf: np.ndarray, opts: ModelOptions, pelvis_up) -> tuple[dict, Statics]:
+def _extract(values: gtsam.Values, kf: np.ndarray, opts: ModelOptions, pelvis_up,
+             pelvis_right=None) -> tuple[dict, Statics]:
     R_kf = {seg: np.stack([values.atPose3(K.pose(seg, k)).rotation().matrix() for k in range(len(kf))])
             for seg in SEGMENTS}
     vecs = {n: np.array(values.atPoint3(K.vector(n))) for n in K.VECTORS}
     axes = {n: np.array(values.atUnit3(K.axis(n)).point3()) for n in used_axes(opts)}
     gb = {s: np.array(values.atConstantBias(K.bias(s)).gyroscope()) for s in SEGMENTS}
     ab = {s: np.array(values.atConstantBias(K.bias(s)).accelerometer()) for s in SEGMENTS}
-    return R_kf, Statics(vecs, axes, pelvis_up, gb, ab)
+    if pelvis_right is True:
+        pelvis_right = axes.get("hip@pelvis")
+    return R_kf, Statics(vecs, axes, pelvis_up, gb, ab, pelvis_right)
 
 
 def interpolate_orientations(t_s: np.ndarray, kf: np.ndarray, R_kf: np.ndarray, R_init: np.ndarray
@@ -186,7 +200,7 @@ def _drift_correct(values: gtsam.Values, t_kf: np.ndarray, kf_count: int, static
     R_kf, _ = {}, None
     for seg in SEGMENTS:
         R_kf[seg] = np.stack([values.atPose3(K.pose(seg, k)).rotation().matrix() for k in range(kf_count)])
-    M = frames.static_frames(statics.vectors, statics.axes, statics.pelvis_up)
+    M = statics.frames()
     new = gtsam.Values(values)
     slopes, changed = [], False
     tt = t_kf - t_kf[0]
@@ -230,6 +244,16 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
     bi = init.initialise(data.t_s, data.acc, gyr_c, R_fused, rate,
                          None if known is None else known.vectors, None if known is None else known.axes)
     pelvis_up = frames.mean_up(data.acc["pelvis"]) if known is None else known.pelvis_up
+    # pelvis right direction: hip-centre line unless the hips are not observable (see Statics)
+    pelvis_right = None if known is None else (True if known.pelvis_right is not None else None)
+    if priors is None:
+        from kinestream.estimator.calibration import joint_excitation
+
+        exc = joint_excitation(bi.R, gyr_c)
+        if not all(exc[f"hip_{s}"]["well_excited"] for s in ("r", "l")):
+            pelvis_right = True
+            log.info("hips moved about one axis only (ratios %.2f/%.2f): pelvis right = hip hinge axis",
+                     exc["hip_r"]["ratio"], exc["hip_l"]["ratio"])
     if priors is None:
         nz = opts.model.noise
         priors = StaticPriors(dict(bi.vectors), dict(bi.axes),
@@ -238,7 +262,7 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
     wg = build_window(data, bi.R, bi.vectors, bi.axes, priors, opts.model)
     err0 = wg.graph.error(wg.values)
     values, iters, err = _lm(wg.graph, wg.values, opts)
-    _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up)
+    _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up, pelvis_right)
     t_kf = data.t_s[wg.kf_idx]
     restarts = 0
     slopes = (float("nan"), float("nan"))
@@ -255,8 +279,8 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
         if err2 >= 0.99 * err:
             break
         values, err = v2, err2
-        _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up)
-    R_kf, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up)
+        _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up, pelvis_right)
+    R_kf, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up, pelvis_right)
     R_full = {s: interpolate_orientations(data.t_s, wg.kf_idx, R_kf[s], bi.R[s]) for s in SEGMENTS}
     runtime, cpu = time.perf_counter() - t0, time.process_time() - c0
     converged = bool(np.isfinite(err) and err <= err0)
@@ -268,8 +292,7 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
 
 def angles_for_window(res: WindowResult, acc_pelvis: np.ndarray | None = None) -> np.ndarray:
     """(N, 18) degrees for a solved window (foot frames from the window's mean ankle pose)."""
-    st = res.statics
-    M = frames.static_frames(st.vectors, st.axes, st.pelvis_up)
+    M = res.statics.frames()
     for s in ("r", "l"):
         M[f"foot_{s}"] = frames.foot_frame(res.R[f"shank_{s}"], M[f"shank_{s}"], res.R[f"foot_{s}"])
     return frames.joint_angles_deg(res.R, M)

@@ -1,0 +1,90 @@
+"""End-to-end: a short simulated treadmill walk (random subject and mounting), self-calibrated solve,
+angles compared with the simulator's truth; calibration file round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
+from kinestream.estimator import calibration, solve
+from kinestream.evaluate import angle_errors
+
+
+@pytest.fixture(scope="module")
+def short_walk():
+    from kinestream.sim import simulate
+    from kinestream.sim.recording import to_recording
+
+    sim = simulate("treadmill", 20.0, seed=3)
+    t, acc, gyr = solve.common_grid(to_recording(sim))
+    return sim, t, acc, gyr
+
+
+def _rel(errs, column_prefix):
+    vals = [e.rel_rmse for e in errs if e.column.startswith(column_prefix)]
+    return float(np.mean(vals))
+
+
+def test_self_calibrated_solve_on_simulated_walk(short_walk):
+    sim, t, acc, gyr = short_walk
+    opts = solve.SolveOptions(window_s=20.0, max_restarts=1)
+    res = solve.solve_recording_arrays(t, acc, gyr, None, opts)
+    assert res.angles_deg.shape == (len(t), len(ANGLE_COLUMNS))
+    assert np.isfinite(res.angles_deg).all()
+    errs = angle_errors(res.t_s, res.angles_deg, sim.truth.t_s, sim.truth.angles_deg, (1.0, 19.0))
+    # walking, no calibration task, random mounting: knee and ankle are well observed
+    assert _rel(errs, "knee_flexion") < 2.0
+    assert _rel(errs, "ankle_dorsiflexion") < 2.0
+    assert _rel(errs, "hip_flexion") < 3.0
+    knee_abs = np.mean([e.abs_rmse for e in errs if e.column.startswith("knee_flexion")])
+    assert knee_abs < 5.0
+    # knee flexion sign: the estimate follows the truth, it is not mirrored
+    i = ANGLE_COLUMNS.index("knee_flexion_r")
+    est = np.interp(sim.truth.t_s, res.t_s, res.angles_deg[:, i])
+    assert np.corrcoef(est, sim.truth.angles_deg[:, i])[0, 1] > 0.95
+    w = res.windows[0]
+    assert w.error_final < w.error_initial
+
+
+def test_calibration_file_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    from kinestream.estimator import keys as K
+
+    st = solve.Statics({n: rng.normal(size=3) * 0.2 for n in K.VECTORS},
+                       {n: (lambda v: v / np.linalg.norm(v))(rng.normal(size=3)) for n in K.AXES},
+                       np.array([0.0, 0.6, 0.8]),
+                       {s: rng.normal(size=3) * 1e-3 for s in SEGMENTS},
+                       {s: rng.normal(size=3) * 0.05 for s in SEGMENTS})
+    exc = {f"{j}_{s}": {"ratio": 0.5, "moved": True, "well_excited": True}
+           for j in ("hip", "knee", "ankle") for s in ("r", "l")}
+    cal = calibration.Calibration(st, {"converged": True, "error_final": 12.5}, exc, "x.kcap")
+    path = calibration.save_calibration(tmp_path / "calib.json", cal)
+    back = calibration.load_calibration(path)
+    for n in K.VECTORS:
+        np.testing.assert_allclose(back.statics.vectors[n], st.vectors[n], rtol=1e-12)
+    for n in K.AXES:
+        np.testing.assert_allclose(back.statics.axes[n], st.axes[n], rtol=1e-12)
+    np.testing.assert_allclose(back.statics.pelvis_up, st.pelvis_up, rtol=1e-12)
+    for s in SEGMENTS:
+        np.testing.assert_allclose(back.statics.gyr_bias[s], st.gyr_bias[s], rtol=1e-12)
+    assert back.fit["error_final"] == 12.5
+    assert back.hips_excited
+    assert all(back.well_excited().values())
+
+
+def test_calibration_file_errors(tmp_path):
+    from kinestream.errors import CalibrationError
+
+    with pytest.raises(CalibrationError, match="does not exist"):
+        calibration.load_calibration(tmp_path / "missing.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(CalibrationError, match="not readable JSON"):
+        calibration.load_calibration(bad)
+    bad.write_text('{"format": "other/1"}')
+    with pytest.raises(CalibrationError, match="expected 'kinestream-calibration/1'"):
+        calibration.load_calibration(bad)
+    bad.write_text('{"format": "kinestream-calibration/1", "vectors_m": {}}')
+    with pytest.raises(CalibrationError, match="vectors_m"):
+        calibration.load_calibration(bad)
