@@ -68,7 +68,7 @@ class FusionParams:
     update_period_s: float = 0.02
     gyr_midpoint: bool = True
     gyr_noise_rad_s: float = 0.004
-    bias_walk_rad_s2: float = 2e-4
+    bias_walk_rad_s2: float = 1e-4
     bias_walk_rest_rad_s2: float = 2e-5
     acc_dir_std: float = 0.05
     acc_dir_std_rest: float = 0.02

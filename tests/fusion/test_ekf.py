@@ -225,7 +225,7 @@ def test_smoothing_improves_inclination_and_keeps_heading_continuous():
 def test_oscillating_linear_acceleration_does_not_bias_inclination():
     # fixed orientation, 10 m/s² oscillation along a tilted line: horizontal and vertical parts are
     # correlated, which biases a gravity measurement that normalises each reading (by ~12° here)
-    t = np.arange(int(30.0 * FS)) / FS
+    t = np.arange(int(40.0 * FS)) / FS
     d = np.array([1.0, 0.0, 1.0]) / math.sqrt(2.0)
     R0 = Rotation.from_euler("xy", [10.0, -20.0], degrees=True)
     acc, gyr, q_true = synth(t, lambda _t: np.zeros(3), R0, bias=np.radians([0.3, -0.2, 0.1]),
@@ -236,4 +236,4 @@ def test_oscillating_linear_acceleration_does_not_bias_inclination():
     assert not r.at_rest.any()
     # the start-up transient (bias unknown, no rest) stays bounded and dies out: no lasting bias
     assert err.max() < 12.0
-    assert err[t > 25.0].max() < 0.5, err[t > 25.0].max()
+    assert err[t > 30.0].max() < 0.5, err[t > 30.0].max()
