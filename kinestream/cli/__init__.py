@@ -34,6 +34,7 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
 def _register_all() -> None:
     from kinestream.cli import capture_tools as _capture_tools
     from kinestream.cli import capture_tools_live as _capture_tools_live
+    from kinestream.cli import demo as _demo
     from kinestream.cli import estimate as _estimate
     from kinestream.cli import evaluate as _evaluate
     from kinestream.cli import export as _export
@@ -42,7 +43,7 @@ def _register_all() -> None:
     from kinestream.cli import simulate as _simulate
 
     for module in (_evaluate, _monitor, _capture_tools_live, _simulate, _capture_tools, _estimate, _run,
-                   _export):
+                   _export, _demo):
         module.register(app)
 
 
