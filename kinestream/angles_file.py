@@ -42,6 +42,23 @@ def _free_path(path: Path, header: str) -> tuple[Path, bool]:
     return candidate, False
 
 
+def _drop_partial_last_row(path: Path) -> None:
+    """Cut a row left half-written by a crash, so appended rows start on a line of their own."""
+    with open(path, "rb+") as f:
+        size = f.seek(0, os.SEEK_END)
+        if size == 0:
+            return
+        f.seek(max(0, size - 4096))
+        tail = f.read()
+        if tail.endswith(b"\n"):
+            return
+        cut = tail.rfind(b"\n")
+        if cut < 0:
+            return  # a single line longer than 4 kB: not ours, leave it
+        f.truncate(size - len(tail) + cut + 1)
+        log.warning("%s: dropped a partial last row (%d bytes) before appending", path, len(tail) - cut - 1)
+
+
 class AngleCsvWriter:
     """Append-only angle CSV writer.
 
@@ -58,6 +75,8 @@ class AngleCsvWriter:
         if self.path != Path(path):
             log.warning("%s exists with other columns; writing to %s instead", path, self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        if appending:
+            _drop_partial_last_row(self.path)
         self._f = open(self.path, "a", encoding="utf-8", newline="")
         if not appending:
             self._f.write(header + "\n")

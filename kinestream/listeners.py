@@ -58,6 +58,9 @@ class CsvListener(Listener):
         self.writer = AngleCsvWriter(path, extra_columns=QUALITY_COLUMNS, flush_s=flush_s)
         self.path = self.writer.path
         self._last_t = -float("inf")
+        self.write_errors = 0  #: failed writes (disk full, I/O error); the pipeline goes on
+        self.last_write_error: str | None = None
+        self._failing = False
 
     @property
     def rows(self) -> int:
@@ -69,10 +72,27 @@ class CsvListener(Listener):
         self._last_t = a.t_s
         extras = ([a.calibration.value] + [float(x) for x in a.std_deg]
                   + [1.0 if o else 0.0 for o in a.observable])
-        self.writer.write(a.t_s, a.angles_deg, extras)
+        try:
+            self.writer.write(a.t_s, a.angles_deg, extras)
+        except OSError as exc:
+            self.write_errors += 1
+            self.last_write_error = exc.strerror or str(exc)
+            if not self._failing:
+                self._failing = True
+                log.error("%s: cannot write angles (%s); rows are lost until it works again", self.path,
+                          self.last_write_error)
+            return
+        if self._failing:
+            self._failing = False
+            log.warning("%s: writing angles again after %d failed writes", self.path, self.write_errors)
 
     def close(self) -> None:
-        self.writer.close()
+        try:
+            self.writer.close()
+        except OSError as exc:
+            self.write_errors += 1
+            self.last_write_error = exc.strerror or str(exc)
+            log.error("%s: closing failed (%s); the last rows may be lost", self.path, self.last_write_error)
 
 
 class ZenohListener(Listener):

@@ -19,6 +19,7 @@ of data time and at the end.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import threading
@@ -26,16 +27,25 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from kinestream.conventions import ANGLE_COLUMNS, JOINTS, angle_columns
 from kinestream.estimator.streaming import GridStep, StreamingEstimator
 from kinestream.grid import FusionStage, GridAssembler
 from kinestream.health import LatencyWindow, ProcessMeter, RateMeter, StageHealth, health_snapshot
 from kinestream.listeners import Listener
-from kinestream.records import CalibrationState, ImuSample
+from kinestream.records import CalibrationState, ImuSample, JointAngles
 from kinestream.systemd import Watchdog, sd_notify
 
 log = logging.getLogger(__name__)
 
 STAGES = ("drivers", "fusion", "smoother", "output")
+#: Per segment, the angle columns that depend on it (a joint depends on its proximal and distal segment).
+_COLUMNS_OF: dict[str, np.ndarray] = {
+    seg: np.array([ANGLE_COLUMNS.index(c) for j in JOINTS if seg in (j.proximal, j.distal)
+                   for c in angle_columns(j)])
+    for seg in {j.proximal for j in JOINTS} | {j.distal for j in JOINTS}
+}
 
 
 @dataclass
@@ -111,6 +121,11 @@ class Pipeline:
         self._start_mono = time.monotonic()
         self.last_health: dict | None = None
         self._arrivals: collections.deque[tuple[float, float]] = collections.deque(maxlen=200_000)
+        # Steps at which an IMU was silent (the grid held its last values): their angles of the joints
+        # that depend on it are NaN, never the stale estimate (conventions.md).
+        self._stale_at: dict[float, tuple[str, ...]] = {}
+        self._stale_order: collections.deque[float] = collections.deque()
+        self._stale_since: dict[str, float] = {}
 
     # ----------------------------------------------------------------------------- run
     def run(self) -> PipelineStats:
@@ -179,6 +194,7 @@ class Pipeline:
                 continue
             st.steps += 1
             self._arrivals.append((r.t_s, r.arrival_s))
+            self._note_stale(r.t_s, r.stale)
             if self._t0_data != self._t0_data:
                 self._t0_data = r.t_s
             st.data_s = r.t_s - self._t0_data
@@ -199,6 +215,7 @@ class Pipeline:
     def _dispatch(self, out, now: float, arrival: float | None = None) -> None:
         st = self.stats
         for a in out:
+            a = self._mask_stale(a)
             if a.stage == "live":
                 st.live += 1
                 if arrival is not None:
@@ -219,6 +236,36 @@ class Pipeline:
             doc = self.estimator.statics_doc()
             for lst in self.listeners:
                 lst.on_calibration(doc)
+
+    def _note_stale(self, t_s: float, stale: tuple[str, ...]) -> None:
+        if stale:
+            self._stale_at[t_s] = stale
+            self._stale_order.append(t_s)
+            if len(self._stale_order) > 200_000:  # nothing refined for a long time: forget the oldest
+                self._stale_at.pop(self._stale_order.popleft(), None)
+        for seg in stale:
+            if seg not in self._stale_since:
+                self._stale_since[seg] = t_s
+                log.warning("%s: no samples since %.2f s; joints that depend on it are NaN", seg, t_s)
+        for seg in [s for s in self._stale_since if s not in stale]:
+            log.warning("%s: samples again at %.2f s (out for %.2f s)", seg, t_s,
+                        t_s - self._stale_since[seg])
+            del self._stale_since[seg]
+
+    def _mask_stale(self, a: JointAngles) -> JointAngles:
+        stale = self._stale_at.get(a.t_s)
+        if a.stage != "live":
+            q = self._stale_order
+            while q and q[0] <= a.t_s:
+                self._stale_at.pop(q.popleft(), None)
+        if not stale:
+            return a
+        cols = np.concatenate([_COLUMNS_OF[s] for s in stale if s in _COLUMNS_OF])
+        angles = a.angles_deg.copy()
+        angles[cols] = np.nan
+        std = a.std_deg.copy()
+        std[cols] = np.nan
+        return dataclasses.replace(a, angles_deg=angles, std_deg=std)
 
     def _refined_age(self, a, now: float) -> float:
         """Refined latency: how long after its own step arrived the refined record is handed out, s."""
@@ -243,8 +290,7 @@ class Pipeline:
         sensors = None
         src_stats = getattr(self.source, "stats", None)
         if isinstance(src_stats, dict) and src_stats:
-            sensors = {seg: {"connected": bool(d.get("connected", True)), "rate_hz": d.get("rate_hz"),
-                             "errors": int(d.get("checksum_errors", 0) or 0)} for seg, d in src_stats.items()}
+            sensors = {seg: self._sensor_health(seg, d) for seg, d in src_stats.items()}
         return health_snapshot(
             uptime_s=time.monotonic() - self._start_mono, calibration=est.state, stages=stages,
             latency_ms={**self.live_latency.percentiles_ms("live_"),
@@ -255,6 +301,22 @@ class Pipeline:
             smoother={"window_keyframes": est.window_keyframes, "updates": est.updates,
                       "restarts": est.restarts, "failures": est.failures},
             data_time_s=round(st.data_s, 3))
+
+    def _sensor_health(self, seg: str, d: dict) -> dict:
+        """One segment's health: connected (port open and samples arriving), errors (link errors
+        since start: dropped bytes, bad checksums, lost samples, clock jumps), a message when not ok."""
+        errors = sum(int(d.get(k, 0) or 0) for k in ("dropped_bytes", "bad_checksums", "counter_gaps",
+                                                       "clock_jumps", "invalid"))
+        out = {"connected": bool(d.get("connected", True)) and seg not in self._stale_since,
+               "rate_hz": d.get("rate_hz"), "errors": errors}
+        if seg in self._stale_since:
+            gone = self.stats.data_s + self._t0_data - self._stale_since[seg]
+            out["message"] = (f"{seg}: no samples for {gone:.1f} s"
+                              + (f" ({d['last_error']})" if d.get("last_error") else "")
+                              + "; joints that depend on it are NaN")
+        elif not out["connected"]:
+            out["message"] = f"{seg}: port not connected ({d.get('last_error') or 'no samples yet'})"
+        return out
 
     def _sample_rate(self) -> float:
         return self.stats.samples / self.stats.data_s if self.stats.data_s > 0 else 0.0

@@ -96,3 +96,23 @@ def write_capture(path: Path, seconds: float, faults: list[Fault] = (), rate_hz:
                     msg = msg[: len(msg) // 2]
                 w.write(1_000_000_000 + n * period_ns + 1000 * k, k, prefix + msg)
     return path
+
+
+def cut_port(src: Path, dst: Path, segment: str, t0_s: float, t1_s: float) -> Path:
+    """Copy capture ``src`` to ``dst`` without the records of ``segment``'s port whose host time is in
+    ``[t0_s, t1_s)`` s after the first record: the sensor is out for that span (cut mid-message at
+    both ends, as when a cable is pulled)."""
+    from kinestream.capture import CaptureReader
+
+    reader = CaptureReader(src)
+    port = next(p["index"] for p in reader.ports if p.get("segment") == segment)
+    extra = {k: v for k, v in reader.manifest.items() if k not in ("format", "ports")}
+    first = None
+    with CaptureWriter(dst, reader.ports, extra) as w:
+        for rec in reader:
+            first = rec.host_ns if first is None else first
+            t = (rec.host_ns - first) / 1e9
+            if rec.port == port and t0_s <= t < t1_s:
+                continue
+            w.write(rec.host_ns, rec.port, rec.data)
+    return dst

@@ -1,0 +1,166 @@
+"""Whole-pipeline faults: the pipeline stays up, the fault shows in health, unaffected joints keep
+flowing, affected joints are NaN while the sensor is out and recover after it returns.
+
+One simulated treadmill walk (26 s) with, at once:
+
+* foot_l out for 3 s (its capture records between 14 and 17 s removed: cut mid-message, as when a
+  cable is pulled), which affects the left ankle only;
+* shank_r sending 0.1 s of NaN samples at 8 s (flagged INVALID by the decoder, skipped by the grid,
+  bridged by interpolation: no output disturbance).
+
+These tests run the full estimator and take about a minute on a loaded machine: ``--runslow``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from faultgen import cut_port
+
+from kinestream.angles_file import read_angle_csv
+from kinestream.conventions import ANGLE_COLUMNS
+from kinestream.estimator.streaming import StreamingEstimator, StreamingOptions
+from kinestream.listeners import CallbackListener
+from kinestream.pipeline import Pipeline
+from kinestream.records import SampleFlag
+from kinestream.sources import open_recording
+
+pytestmark = pytest.mark.slow
+
+OUT = (14.0, 17.0)
+NAN_SPAN = (8.0, 8.1)
+LEFT_ANKLE = [i for i, c in enumerate(ANGLE_COLUMNS) if c.startswith("ankle_") and c.endswith("_l")]
+UNAFFECTED = [i for i in range(18) if i not in LEFT_ANKLE]
+#: Well-observed sagittal angles of the joints that do not depend on foot_l.
+SAGITTAL = [ANGLE_COLUMNS.index(c) for c in ("hip_flexion_r", "hip_flexion_l", "knee_flexion_r",
+                                               "knee_flexion_l", "ankle_dorsiflexion_r")]
+
+
+class _NanInjector:
+    """Source wrapper: shank_r samples in NAN_SPAN get NaN specific force and the INVALID flag, as the
+    Xbus decoder delivers a NaN sample (see test_driver_faults)."""
+
+    def __init__(self, src) -> None:
+        self.src = src
+        self.injected = 0
+
+    def __iter__(self):
+        for s in self.src:
+            if s.segment == "shank_r" and NAN_SPAN[0] <= s.t_s < NAN_SPAN[1]:
+                self.injected += 1
+                s = dataclasses.replace(s, acc_m_s2=np.full(3, np.nan), flags=s.flags | SampleFlag.INVALID)
+            yield s
+
+    @property
+    def stats(self):
+        return self.src.stats
+
+    def close(self) -> None:
+        self.src.close()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    from kinestream.sim import simulate, write_recording
+
+    tmp = tmp_path_factory.mktemp("pipefaults")
+    rec = write_recording(simulate("treadmill", 26.0, seed=3), tmp / "sim")
+    faulty = cut_port(rec / "recording.kcap", tmp / "faulty.kcap", "foot_l", *OUT)
+    records, health = [], []
+    newest = [float("nan")]  # output time of the newest live record: "now" for a health snapshot
+
+    def on_angles(a):
+        records.append(a)
+        if a.stage == "live":
+            newest[0] = a.t_s
+
+    src = _NanInjector(open_recording(faulty))
+    opts = StreamingOptions(selfcal_s=5.0, init_s=3.0, quality_every_s=3.0)
+    listener = CallbackListener(on_angles, lambda doc: health.append((newest[0], doc)))
+    pipe = Pipeline(src, StreamingEstimator(opts), [listener], health_every_s=0.05)
+    stats = pipe.run()
+    t_true, truth = read_angle_csv(rec / "truth.csv")
+    refined = [r for r in records if r.stage == "refined"]
+    t = np.array([r.t_s for r in refined])
+    a = np.array([r.angles_deg for r in refined])
+    ref = np.column_stack([np.interp(t, t_true, truth[:, j]) for j in range(18)])
+    return {"stats": stats, "health": health, "records": records, "t": t, "a": a, "truth": ref,
+            "injected": src.injected}
+
+
+def _shape_err(run, lo: float, hi: float, cols) -> np.ndarray:
+    """Per column: mean |error| with the offset removed per second (the shape of the curve, robust
+    to the slow drift of weakly observable DOFs), over [lo, hi), degrees."""
+    t, a, ref = run["t"], run["a"], run["truth"]
+    errs = []
+    for w in np.arange(lo, hi - 0.5, 1.0):
+        m = (t >= w) & (t < min(w + 1.0, hi))
+        e = a[m][:, cols] - ref[m][:, cols]
+        errs.append(np.nanmean(np.abs(e - np.nanmean(e, axis=0)), axis=0))
+    return np.nanmean(np.array(errs), axis=0)
+
+
+def test_pipeline_stays_up_through_the_faults(run):
+    st = run["stats"]
+    assert st.data_s > 25.5 and not st.stopped
+    t = run["t"]
+    assert t[-1] > 25.5 and abs(len(t) / (t[-1] - t[0]) - 200.0) < 3.0  # refined at the pelvis rate
+    assert np.all(np.diff(t) > 0)
+
+
+def test_invalid_samples_are_counted_and_bridged(run):
+    assert run["injected"] == 20
+    assert run["health"][-1][1]["dropped"]["samples"] >= 20
+    m = (run["t"] >= NAN_SPAN[0] - 0.5) & (run["t"] < NAN_SPAN[1] + 0.5)
+    assert np.all(np.isfinite(run["a"][m]))  # 0.1 s of bad samples: interpolated, not NaN
+    before = _shape_err(run, 6.0, NAN_SPAN[0], SAGITTAL)
+    during = _shape_err(run, NAN_SPAN[0], NAN_SPAN[0] + 1.0, SAGITTAL)
+    assert np.all(during < before + 1.0), (before, during)
+
+
+def test_unaffected_joints_keep_flowing_while_a_sensor_is_out(run):
+    t, a = run["t"], run["a"]
+    m = (t >= OUT[0]) & (t < OUT[1])
+    assert np.all(np.isfinite(a[m][:, UNAFFECTED]))
+    before = _shape_err(run, 10.0, OUT[0], SAGITTAL)
+    during = _shape_err(run, OUT[0], OUT[1], SAGITTAL)
+    names = [ANGLE_COLUMNS[i] for i in SAGITTAL]
+    assert np.all(during < before + 2.0), dict(zip(names, during, strict=True))
+
+
+def test_affected_joints_are_nan_while_the_sensor_is_out(run):
+    t, a = run["t"], run["a"]
+    # The grid waits max_wait_s (0.25 s) before it calls a sensor silent; the cut is in host time,
+    # which runs a few ms off the output time: keep 0.1 s off the end.
+    m = (t >= OUT[0] + 0.3) & (t < OUT[1] - 0.1)
+    assert m.sum() > 500
+    assert np.all(np.isnan(a[m][:, LEFT_ANKLE]))
+    live = [r for r in run["records"] if r.stage == "live" and OUT[0] + 0.3 <= r.t_s < OUT[1] - 0.1]
+    assert live and all(np.all(np.isnan(r.angles_deg[LEFT_ANKLE])) for r in live)
+
+
+def test_sensor_outage_is_reported_in_health(run):
+    during = [doc for t, doc in run["health"] if OUT[0] + 0.5 <= t < OUT[1] - 0.3]
+    assert len(during) >= 3, "no health snapshots during the outage"
+    for h in during:
+        foot = h["sensors"]["foot_l"]
+        assert foot["connected"] is False and foot["message"].startswith("foot_l: no samples for ")
+        assert all(h["sensors"][s]["connected"] for s in h["sensors"] if s != "foot_l")
+    before = [doc for t, doc in run["health"] if 8.0 <= t < OUT[0]]
+    assert before and all(h["sensors"]["foot_l"]["connected"] for h in before)
+    after = run["health"][-1][1]["sensors"]["foot_l"]
+    assert after["connected"] is True and "message" not in after
+    assert after["errors"] > 0  # the cut left lost samples and broken messages
+
+
+@pytest.mark.xfail(strict=True, reason="estimator: the held values of a silent IMU still feed the "
+                                       "filters and the smoother, so its joints take longer than 3 s "
+                                       "to recover after it returns")
+def test_affected_joints_recover_within_three_seconds(run):
+    t, a = run["t"], run["a"]
+    assert np.all(np.isfinite(a[t >= OUT[1] + 0.5][:, LEFT_ANKLE]))  # NaN only while out
+    before = _shape_err(run, 9.0, OUT[0], LEFT_ANKLE)
+    after = _shape_err(run, OUT[1] + 3.0, 26.0, LEFT_ANKLE)
+    assert np.all(after < 2.0 * before + 1.0), (before, after)
