@@ -4,7 +4,7 @@ Input is the common sample grid (one step per pelvis sample: all seven IMUs resa
 time, their raw specific force and rate, and the streaming fusion orientation and gyro bias of each
 IMU). Output is :class:`~kinestream.records.JointAngles` in two stages:
 
-* **live**: for every ``live_every``-th grid step, as soon as the step arrives: the fused
+* **live**: at ``live_rate_hz`` (every n-th grid step), as soon as the step arrives: the fused
   orientation of each IMU carried by that IMU's newest keyframe correction
   ``D = R_smoothed(k) R_fused(k)^T`` (a nav-side rotation), so the latency is the grid and fusion
   latency only, never a smoother update;
@@ -14,12 +14,12 @@ IMU). Output is :class:`~kinestream.records.JointAngles` in two stages:
 
 Phases (:class:`~kinestream.records.CalibrationState`):
 
-1. **warm-up** (state ``none``, no angles): ``init_s`` (with known statics) or ``selfcal_s``
+1. **warm-up** (state ``none``, no angles yet): ``init_s`` (with known statics) or ``selfcal_s``
    (self-calibration) seconds are buffered, then :func:`kinestream.estimator.init.initialise` aligns
    the IMU headings and, without known statics, identifies the IMU→joint vectors and hinge axes in
    batch from that buffer.
 2. **streaming**: a GTSAM ``IncrementalFixedLagSmoother`` (iSAM2 with marginalisation) runs on
-   keyframes (one per ``samples_per_keyframe`` grid steps) with the estimator's builders
+   keyframes (``keyframe_rate_hz``) with the estimator's builders
    (:func:`~kinestream.estimator.bodymodel.add_imu_factor`,
    :func:`~kinestream.estimator.bodymodel.add_keyframe_factors`,
    :func:`~kinestream.estimator.bodymodel.add_static_factors`,
@@ -89,7 +89,9 @@ class StreamingOptions:
     """Settings of the streaming estimator (times in s on the output time base).
 
     Attributes:
-        samples_per_keyframe: grid steps per keyframe (200 Hz: 20 → 10 keyframes/s).
+        keyframe_rate_hz: keyframes per second; the grid steps per keyframe are set from the
+            measured grid rate at the end of the warm-up (200 Hz: 20 steps, 100 Hz: 10).
+        live_rate_hz: live outputs per second (every n-th grid step, n from the grid rate).
         lag_s: fixed-lag window; refined angles leave it between ``lag_s`` and ``lag_s +
             marginalize_every_s`` after their time.
         marginalize_every_s: keyframes are marginalised in blocks of this length (their keys share
@@ -97,9 +99,12 @@ class StreamingOptions:
             keyframe sits at the far end of the chain), so it is done once per block, not per keyframe.
         init_s: warm-up buffer when vectors and axes are known (heading alignment only).
         selfcal_s: warm-up buffer for a self-calibration (batch identification of vectors and axes).
+        min_motion_s: the warm-up also needs this much movement (a leg IMU turning faster than
+            ``motion_rate_rad_s``): headings and joint vectors are not observable while standing.
+        motion_rate_rad_s: rate threshold of "movement", rad/s.
+        max_warmup_s: the warm-up buffer slides beyond this length while the subject keeps still.
         converge_s: streaming time after which a self-calibration counts as ``calibrated``.
         reanchor_s: restart period of the smoother (bounded information on the statics).
-        live_every: one live output every this many grid steps.
         relinearize_threshold: iSAM2 relinearisation threshold (tangent-space units).
         relinearize_skip: iSAM2 relinearisation check every this many updates.
         extra_iterations: additional iSAM2 updates (no new factors) per keyframe.
@@ -114,14 +119,17 @@ class StreamingOptions:
         model: graph structure and noise (shared with the offline solve).
     """
 
-    samples_per_keyframe: int = 20
+    keyframe_rate_hz: float = 10.0
     lag_s: float = 2.0
     marginalize_every_s: float = 2.0
-    init_s: float = 8.0
+    init_s: float = 5.0
     selfcal_s: float = 30.0
+    min_motion_s: float = 3.0
+    motion_rate_rad_s: float = 1.0
+    max_warmup_s: float = 120.0
     converge_s: float = 120.0
     reanchor_s: float = 120.0
-    live_every: int = 2
+    live_rate_hz: float = 100.0
     relinearize_threshold: float = 0.2
     relinearize_skip: int = 10
     extra_iterations: int = 0
@@ -255,6 +263,8 @@ class StreamingEstimator:
         self._known_state = statics_state
         self._foot_M = foot_M
         self._warm: list[GridStep] = []
+        self._warm_moving: collections.deque[bool] = collections.deque()
+        self._moving_n = 0
         self._steps: collections.deque[GridStep] = collections.deque()  # not yet refined
         self._step_count = 0
         self._kfs: collections.deque[_Keyframe] = collections.deque()  # in the smoother window
@@ -278,6 +288,10 @@ class StreamingEstimator:
         self.restarts = 0
         self.failures = 0
         self.warmup_runtime_s = math.nan
+        self.warmup_data_s = math.nan
+        self.rate_hz = math.nan
+        self._spk = 20
+        self._live_every = 2
 
     # ----------------------------------------------------------------------------- public
     @property
@@ -304,8 +318,18 @@ class StreamingEstimator:
         """Consume one grid step; returns the live and refined angles that became ready."""
         if self._smoother is None:
             self._warm.append(step)
-            need = self.opts.init_s if self.known is not None else self.opts.selfcal_s
-            if step.t_s - self._warm[0].t_s < need:
+            moving = bool(np.max(np.linalg.norm(step.gyr[1:] - step.gyr_bias[1:], axis=1))
+                          > self.opts.motion_rate_rad_s)
+            self._warm_moving.append(moving)
+            self._moving_n += moving
+            o = self.opts
+            while len(self._warm) > 2 and self._warm[-1].t_s - self._warm[0].t_s > o.max_warmup_s:
+                self._warm.pop(0)  # no motion for a long time: keep a sliding buffer
+                self._moving_n -= self._warm_moving.popleft()
+            need = o.init_s if self.known is not None else o.selfcal_s
+            span = step.t_s - self._warm[0].t_s
+            moving_s = self._moving_n * span / max(1, len(self._warm) - 1)
+            if span < need or moving_s < min(o.min_motion_s, need):
                 return []
             return self._start()
         return self._stream(step)
@@ -314,7 +338,7 @@ class StreamingEstimator:
         """End of data: the remaining window is emitted as refined angles."""
         out: list[JointAngles] = []
         if self._smoother is None:
-            if len(self._warm) < 4 * self.opts.samples_per_keyframe:
+            if len(self._warm) < 40:
                 log.warning("stream ended during the warm-up (%d steps): no angles", len(self._warm))
                 return out
             out += self._start()
@@ -362,6 +386,10 @@ class StreamingEstimator:
                 for i, seg in enumerate(SEGMENTS)}
         gyr_c = {seg: gyr[seg] - bias[seg] for seg in SEGMENTS}
         rate = 1.0 / float(np.median(np.diff(t)))
+        self.rate_hz = rate
+        self._spk = max(1, int(round(rate / self.opts.keyframe_rate_hz)))
+        self._live_every = max(1, int(round(rate / self.opts.live_rate_hz)))
+        self.warmup_data_s = float(t[-1] - t[0])
         known = self.known
         bi = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors,
                              None if known is None else known.axes)
@@ -399,7 +427,7 @@ class StreamingEstimator:
         # replay the buffered warm-up steps through the smoother, with per-step heading offsets
         out: list[JointAngles] = []
         self._warm_D = {id(s): np.stack([bi.R[seg][j] @ Rf[seg][j].T for seg in SEGMENTS])
-                        for j, s in enumerate(warm) if j % self.opts.samples_per_keyframe == 0}
+                        for j, s in enumerate(warm) if j % self._spk == 0}
         self._D_init = D0
         for s in warm:
             out += self._stream(s)
@@ -418,10 +446,10 @@ class StreamingEstimator:
         self._steps.append(step)
         idx = self._step_count
         self._step_count += 1
-        self._push_relw(step)
-        if idx % self.opts.samples_per_keyframe == 0:
+        if idx % self._spk == 0:
             out += self._keyframe(step, idx)
-        if idx % self.opts.live_every == 0:
+        if idx % self._live_every == 0:
+            self._push_relw(step)
             R = self._D_live @ step.R_fused
             a = angles_deg(R[None], self._M)[0]
             out.append(JointAngles(step.t_s, a, self._std_deg.copy(), self._observable.copy(), "live",
@@ -437,7 +465,7 @@ class StreamingEstimator:
             p, d = _PROX[j], _DIST[j]
             rel[j] = w[d] - R[d].T @ R[p] @ w[p]
         self._relw.append(rel)
-        keep = int(self.opts.observability_s * 200.0 / max(1, self.opts.live_every))
+        keep = int(self.opts.observability_s * self.rate_hz / self._live_every)
         while len(self._relw) > keep:
             self._relw.popleft()
 

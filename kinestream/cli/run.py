@@ -31,9 +31,14 @@ def _open_source(source: Path, speed: float | None, stop: threading.Event):
             raise ConfigError(f"{source}: no IMU configured for {', '.join(cfg.missing_segments)}; "
                               "the body model needs all seven")
         return LiveSource(cfg, stop=stop), cfg
-    from kinestream.sources import open_recording
+    if source.suffix.lower() == ".mat":
+        from kinestream.qmt_import import open_qmt
 
-    src = open_recording(source)
+        src = open_qmt(source)
+    else:
+        from kinestream.sources import open_recording
+
+        src = open_recording(source)
     if speed is None:
         return src, None
     return _Paced(src, speed), None
@@ -60,7 +65,7 @@ class _Paced:
 
 
 def run_command(
-    source: Path = typer.Argument(..., help="Box configuration (.toml) or recording (.kcap, .h5)."),
+    source: Path = typer.Argument(..., help="Box configuration (.toml) or recording (.kcap, .h5, qmt .mat)."),
     calibration: Path | None = typer.Option(None, "--calibration", "-c",
                                             help="Calibration file (JSON); without it: self-calibrate."),
     output: Path | None = typer.Option(None, "--output", "-o", help="Angle CSV of the refined stream."),
@@ -72,6 +77,8 @@ def run_command(
                                           help="Folder of the persisted estimator state (resume)."),
     box_id: str = typer.Option("box01", "--box-id", help="Box id for Zenoh keys (recordings)."),
     selfcal_s: float = typer.Option(30.0, "--selfcal-s", help="Self-calibration batch length, s."),
+    init_s: float = typer.Option(5.0, "--init-s",
+                                 help="Warm-up with a calibration or saved state (heading alignment), s."),
     lag_s: float = typer.Option(2.0, "--lag-s", help="Fixed-lag window, s."),
 ) -> None:
     """Estimate joint angles from live ports or a recording, continuously."""
@@ -99,7 +106,7 @@ def run_command(
         if state_dir is None:
             state_dir = cfg.estimator.state_dir
     store = StateStore(state_dir) if state_dir is not None else None
-    opts = StreamingOptions(selfcal_s=selfcal_s, lag_s=lag_s)
+    opts = StreamingOptions(selfcal_s=selfcal_s, init_s=init_s, lag_s=lag_s)
     statics, foot, cal_state = None, None, CalibrationState.CALIBRATED
     saved = store.load() if store is not None else None
     if calibration is not None:
