@@ -300,7 +300,17 @@ class Pipeline:
             rtf={s: (round(st.stage_s[s] / st.data_s, 4) if st.data_s > 0 else None) for s in STAGES},
             smoother={"window_keyframes": est.window_keyframes, "updates": est.updates,
                       "restarts": est.restarts, "failures": est.failures},
-            data_time_s=round(st.data_s, 3))
+            data_time_s=round(st.data_s, 3), outputs=self._output_health())
+
+    def _output_health(self) -> dict:
+        """Per output with a write-error count (angle CSV): failed writes and the last error."""
+        out = {}
+        for lst in self.listeners:
+            n = getattr(lst, "write_errors", None)
+            if n is not None:
+                name = str(getattr(lst, "path", type(lst).__name__))
+                out[name] = {"write_errors": int(n), "last_error": getattr(lst, "last_write_error", None)}
+        return out
 
     def _sensor_health(self, seg: str, d: dict) -> dict:
         """One segment's health: connected (port open and samples arriving), errors (link errors

@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from faultgen import sample_index, write_capture
 from ptyrig import box_for, decode
@@ -166,3 +167,132 @@ def test_recorder_keeps_running_on_a_full_disk_and_resumes_when_space_returns(tm
         assert idx == sorted(set(idx)) and idx[-1] == 1199, seg  # resumed and reached the end
         assert stats[seg]["bad_checksums"] == 0 and stats[seg]["malformed"] == 0
     assert sum(len(v) for v in samples.values()) < 7 * 1200  # the full-disk span is missing
+
+
+def test_angle_csv_on_a_full_disk_keeps_whole_rows_and_resumes(tmp_path):
+    """The run's angle CSV on a 64 kB tmpfs that fills up, then gets space back: the listener counts
+    the failed writes (the pipeline goes on), every row in the file is whole and correct."""
+    from kinestream.angles_file import read_angle_csv
+    from kinestream.listeners import CsvListener
+    from kinestream.records import JointAngles
+
+    mnt = tmp_path / "small"
+    if not _tmpfs(mnt, "64k"):
+        pytest.skip("needs root to mount a 64 kB tmpfs")
+    try:
+        filler = mnt / "filler"
+        filler.write_bytes(b"x" * 40_000)
+        lst = CsvListener(mnt / "angles.csv", flush_s=0.0)
+
+        def row(i: int) -> JointAngles:
+            return JointAngles(i * 0.005, np.full(18, float(i % 90)), std_deg=np.ones(18))
+
+        for i in range(300):  # ~100 kB of rows into ~24 kB of space
+            lst.on_angles(row(i))
+        assert lst.write_errors > 0 and "No space left" in lst.last_write_error
+        filler.unlink()  # space comes back
+        errors = lst.write_errors
+        for i in range(300, 360):
+            lst.on_angles(row(i))
+        lst.close()
+        assert lst.write_errors == errors  # writing works again
+        t, a = read_angle_csv(mnt / "angles.csv")
+        idx = np.round(t / 0.005).astype(int)
+        assert len(t) > 60 and np.all(np.diff(t) > 0)
+        assert idx[-1] == 359 and np.all(a == (idx % 90)[:, None])  # every row whole and correct
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+def _last_row_time(path: Path) -> float | None:
+    """Output time of the last whole row of an angle CSV (None while it has none)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    lines = data[: data.rfind(b"\n") + 1].splitlines()
+    if len(lines) < 2:
+        return None
+    return float(lines[-1].split(b",", 1)[0])
+
+
+@pytest.mark.slow
+def test_kill_9_during_run_keeps_whole_rows_and_restart_appends(tmp_path):
+    from kinestream.angles_file import read_angle_csv
+    from kinestream.sim import simulate, write_recording
+
+    rec = write_recording(simulate("treadmill", 40.0, seed=4), tmp_path / "sim") / "recording.kcap"
+    csv = tmp_path / "angles.csv"
+    argv = [sys.executable, "-m", "kinestream", "run", str(rec), "--no-zenoh", "-o", str(csv),
+            "--selfcal-s", "5", "--state-dir", str(tmp_path / "state")]
+    proc = subprocess.Popen(argv + ["--speed", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    seen: list[tuple[float, float]] = []  # (wall s, last row time s) each time the file grew
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            t = _last_row_time(csv)
+            if t is not None and (not seen or t > seen[-1][1]):
+                seen.append((time.monotonic(), t))
+            if seen and seen[-1][0] - seen[0][0] > 5.0:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        killed = time.monotonic()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert len(seen) >= 4, seen
+    before = csv.read_bytes()
+    assert _last_row_time(csv) >= seen[-1][1]  # nothing that had reached the file is lost
+    assert killed - seen[-1][0] < 5.0
+    t0, a0 = read_angle_csv(csv)
+    assert len(t0) > 200 and np.all(np.diff(t0) > 0)
+    # A restart appends to the same file after the last whole row; nothing before it changes.
+    res = subprocess.run(argv + ["--speed", "max"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    after = csv.read_bytes()
+    whole = before[: before.rfind(b"\n") + 1]
+    assert after.startswith(whole) and len(after) > len(before)
+    t1, _ = read_angle_csv(csv)
+    assert len(t1) > len(t0) + 1000 and np.array_equal(t1[: len(t0)], t0)
+
+
+def test_pipeline_health_reports_output_write_errors(tmp_path):
+    """A failing angle CSV shows in the health snapshot's ``outputs`` with its error."""
+    from kinestream.estimator.streaming import StreamingEstimator
+    from kinestream.listeners import CsvListener
+    from kinestream.pipeline import Pipeline
+
+    lst = CsvListener(tmp_path / "a.csv")
+    lst.write_errors, lst.last_write_error = 3, "No space left on device"
+    doc = Pipeline([], StreamingEstimator(), [lst]).health()
+    assert doc["outputs"] == {str(lst.path): {"write_errors": 3, "last_error": "No space left on device"}}
+    lst.close()
+
+
+def test_angle_rows_reach_the_file_within_one_second(tmp_path):
+    """What a kill -9 of ``run`` can lose: rows handed to the CSV listener are in the file (the page
+    cache survives the process) at most ``flush_s`` = 1 s later, checked while writing at 200 Hz."""
+    from kinestream.listeners import CsvListener
+    from kinestream.records import JointAngles
+
+    lst = CsvListener(tmp_path / "angles.csv")
+    written: list[tuple[float, float]] = []  # (wall s, row time s)
+    start = time.monotonic()
+    i = 0
+    while time.monotonic() - start < 3.5:
+        t = i * 0.005
+        lst.on_angles(JointAngles(t, np.zeros(18)))
+        now = time.monotonic()
+        written.append((now, t))
+        on_disk = _last_row_time(lst.path)
+        # the newest row written more than 1 s ago must be on disk
+        old = [rt for w, rt in written if now - w > 1.0]
+        if old:
+            assert on_disk is not None and on_disk >= old[-1], (now - start, on_disk, old[-1])
+        i += 1
+        time.sleep(0.005)
+    lst.close()
+    assert i > 300
