@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kinestream.drivers.sample_stats import SampleStats
 from kinestream.records import ImuSample, SampleFlag
 
 log = logging.getLogger(__name__)
@@ -108,17 +109,8 @@ def encode_frame(
     return cobs_encode(body + _CRC.pack(zlib.crc32(body))) + b"\x00"
 
 
-@dataclass
-class KhubSensorStats:
-    """Counters of one hub sensor."""
-
-    samples: int = 0
-    counter_gaps: int = 0  #: samples lost (sequence steps > 1)
-    gap_events: int = 0
-    duplicates: int = 0  #: repeated or stale (older) sequence numbers
-    invalid: int = 0
-    saturated: int = 0
-    clock_jumps: int = 0  #: sequence or hub clock restarts
+#: Counters of one hub sensor.
+KhubSensorStats = SampleStats
 
 
 @dataclass
@@ -308,13 +300,7 @@ class KhubParser:
         """Counters of one sensor, plus the link counters (shared by every sensor of the hub)."""
         s, l = self._state[index].stats, self.stats
         return {
-            "samples": s.samples,
-            "counter_gaps": s.counter_gaps,
-            "gap_events": s.gap_events,
-            "duplicates": s.duplicates,
-            "invalid": s.invalid,
-            "saturated": s.saturated,
-            "clock_jumps": s.clock_jumps,
+            **s.as_dict(),
             "link_frames": l.frames,
             "bytes": l.bytes_in,
             "dropped_bytes": l.dropped_bytes,

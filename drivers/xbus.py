@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kinestream.drivers.sample_stats import SampleStats
 from kinestream.records import ImuSample, SampleFlag
 
 log = logging.getLogger(__name__)
@@ -383,20 +384,14 @@ def decode_mtdata2(payload: bytes) -> MTData2:
 
 
 @dataclass
-class XbusSampleStats:
+class XbusSampleStats(SampleStats):
     """Counters of one :class:`XbusSampleDecoder` (the framing counters are in the parser)."""
 
-    samples: int = 0  #: ImuSamples produced (duplicates included, flagged)
-    counter_gaps: int = 0  #: samples lost, from PacketCounter / SampleTimeFine steps
-    gap_events: int = 0  #: places where one or more samples were lost
-    duplicates: int = 0  #: repeated (or stale, out-of-order) samples
-    invalid: int = 0  #: samples flagged INVALID (missing or non-finite acc/gyr)
-    saturated: int = 0  #: samples flagged SATURATED
-    clock_jumps: int = 0  #: device clock restarts (reboot, counter reset)
     unknown_data_ids: int = 0  #: MTData2 packets skipped by their size field
     malformed: int = 0  #: MTData2 payloads that were cut or inconsistent
     other_messages: int = 0  #: non-MTData2 messages seen (acks, wake-ups, errors) and skipped
     error_messages: int = 0  #: Error (0x42) messages among them
+    wakeups: int = 0  #: WakeUp (0x3E) messages among them: the device restarted
 
 
 class XbusSampleDecoder:
@@ -468,6 +463,9 @@ class XbusSampleDecoder:
                 st.error_messages += 1
                 log.warning("%s: device reported error code %s", self.segment,
                             msg.payload[0] if msg.payload else "?")
+            elif msg.mid == MID_WAKEUP:
+                st.wakeups += 1
+                log.warning("%s: device sent WakeUp in the data stream (it restarted)", self.segment)
             elif msg.mid == MID_DEVICE_ID and len(msg.payload) >= 4:
                 self.device_id = _U32.unpack_from(msg.payload)[0]
             return None
@@ -578,18 +576,9 @@ class XbusSampleDecoder:
         """Framing and sample counters in one flat dict."""
         p, s = self.parser.stats, self.stats
         return {
-            "samples": s.samples,
             "messages": p.messages,
             "bytes": p.bytes_in,
             "dropped_bytes": p.dropped_bytes,
             "bad_checksums": p.bad_checksums,
-            "counter_gaps": s.counter_gaps,
-            "gap_events": s.gap_events,
-            "duplicates": s.duplicates,
-            "invalid": s.invalid,
-            "saturated": s.saturated,
-            "clock_jumps": s.clock_jumps,
-            "unknown_data_ids": s.unknown_data_ids,
-            "malformed": s.malformed,
-            "other_messages": s.other_messages,
+            **s.as_dict(),
         }
