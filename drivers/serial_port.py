@@ -189,6 +189,7 @@ class PortReader:
         os.set_blocking(self._wake_r, False)
         self._reader: threading.Thread | None = None
         self._started = False
+        self._reopen: dict[int, str] = {}  # port index -> reason, handled by the reader thread
 
     # ------------------------------------------------------------------ public API
     def start(self) -> PortReader:
@@ -252,6 +253,13 @@ class PortReader:
                 out.append(self._queue.get_nowait())
             except queue.Empty:
                 return out
+
+    def reopen(self, index: int, reason: str) -> None:
+        """Close port ``index`` and open it again (``on_open`` runs again), e.g. after the device
+        restarted and must be configured anew; counted and logged as a disconnect with ``reason``."""
+        with self._lock:
+            self._reopen[index] = reason
+        self._wake()
 
     def status(self) -> list[PortStatus]:
         """A snapshot of every port's :class:`PortStatus`, in port order."""
@@ -409,6 +417,12 @@ class PortReader:
                         continue
                     if key.data.ser is not None:
                         self._read_port(sel, key.data)
+                if self._reopen:
+                    with self._lock:
+                        todo, self._reopen = self._reopen, {}
+                    for index, reason in todo.items():
+                        if self._ports[index].ser is not None:
+                            self._disconnect(sel, self._ports[index], reason)
                 self._register(sel)
             # Final pass: whatever the kernel still buffers (or delivers within FINAL_READ_S) is
             # delivered before closing. (A tty read with VMIN = 0 returns b'' when empty, so only

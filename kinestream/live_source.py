@@ -67,15 +67,22 @@ class LiveSource(CaptureSource):
         self._stop = stop if stop is not None else threading.Event()
         self._poll_s = float(poll_s)
         specs = [PortSpec(pc.name, pc.path, pc.baud) for pc in config.ports]
+        self._configure = configure
         self.reader = PortReader(specs, on_open=configure_hook(config.ports) if configure else None)
         self.reader.start()
         self._records = self._chunks()
 
     def _chunks(self) -> Iterator:
+        wakeups = dict.fromkeys(self._ports, 0)
+        xbus = {i: p.decoder for i, p in self._ports.items() if p.protocol == "xbus" and self._configure}
         while not self._stop.is_set():
             chunk = self.reader.get(self._poll_s)
             if chunk is not None:
                 yield chunk
+            for i, dec in xbus.items():  # a WakeUp while measuring: the device restarted
+                if dec.stats.wakeups != wakeups[i]:
+                    wakeups[i] = dec.stats.wakeups
+                    self.reader.reopen(i, "device restarted (WakeUp); configuring it again")
 
     def __next__(self):
         if self._stop.is_set():

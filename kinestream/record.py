@@ -14,6 +14,8 @@ manifest (``device_id`` of each port entry). With ``configure=False`` every byte
 The manifest is written once the ports have connected (or after ``connect_timeout_s``), so it can
 name the devices; chunks read meanwhile wait in the reader's queue. A port that fails is reopened
 (and reconfigured) by the reader while the others keep recording; :class:`RecordStats` reports it.
+A configured Xbus device that sends WakeUp while measuring has restarted: its port is closed and
+opened again so the whole conversation runs anew.
 Stopping (``stop`` event, ``duration_s``, Ctrl-C / SIGTERM in the CLI) reads what the kernel still
 buffers, writes it, then flushes and closes the file.
 """
@@ -33,7 +35,7 @@ from kinestream.capture import CaptureWriter
 from kinestream.config import BoxConfig
 from kinestream.drivers.khub import KhubParser
 from kinestream.drivers.serial_port import Chunk, PortReader, PortSpec, PortStatus
-from kinestream.drivers.xbus import MID_MTDATA2, XbusParser
+from kinestream.drivers.xbus import MID_MTDATA2, MID_WAKEUP, XbusParser
 from kinestream.drivers.xbus_device import XbusSession, configure_hook
 from kinestream.errors import RecordingError
 
@@ -95,15 +97,22 @@ class _Counter:
         self.protocol = protocol
         self.samples = 0
         self.bytes = 0
+        self.wakeups = 0
         self._xbus = XbusParser() if protocol == "xbus" else None
         self._khub = KhubParser(sensors) if protocol == "khub" else None
 
-    def feed(self, data: bytes) -> None:
+    def feed(self, data: bytes) -> bool:
+        """Count one chunk; True when it holds a WakeUp (an Xbus device that restarted)."""
         self.bytes += len(data)
         if self._xbus is not None:
-            self.samples += sum(1 for m in self._xbus.feed(data) if m.mid == MID_MTDATA2)
+            msgs = self._xbus.feed(data)
+            self.samples += sum(1 for m in msgs if m.mid == MID_MTDATA2)
+            if any(m.mid == MID_WAKEUP for m in msgs):
+                self.wakeups += 1
+                return True
         else:
             self.samples += len(self._khub.feed(data))
+        return False
 
     @property
     def dropped_bytes(self) -> int:
@@ -193,7 +202,10 @@ class Recorder:
 
     def _write(self, chunk: Chunk) -> None:
         self._writer.write(chunk.host_ns, chunk.port, chunk.data)
-        self._counters[chunk.port].feed(chunk.data)
+        if self._counters[chunk.port].feed(chunk.data) and self.configure:
+            name = self.config.ports[chunk.port].name
+            log.warning("%s: device sent WakeUp while measuring (it restarted); configuring it again", name)
+            self._reader.reopen(chunk.port, "device restarted (WakeUp); configuring it again")
 
     def stats(self) -> RecordStats:
         """Current progress."""

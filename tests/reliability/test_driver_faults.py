@@ -60,7 +60,8 @@ def _assert_intact(segment: str, samples, skip: set[int] = frozenset()) -> None:
 def test_clean_port_is_complete_and_ports_were_configured(rig):
     assert _indices(rig.samples["pelvis"]) == list(range(N))
     _assert_intact("pelvis", rig.samples["pelvis"])
-    assert all(p.port.connects == 1 and p.port.disconnects == 0 for p in rig.record.ports)
+    assert all(p.port.connects == 1 and p.port.disconnects == 0 for p in rig.record.ports
+               if p.name != "foot_l")  # foot_l restarts (see the reboot test)
     assert len(rig.record.device_ids) == 7  # every device answered the conversation
     assert rig.stats["pelvis"]["dropped_bytes"] == 0 and rig.stats["pelvis"]["bad_checksums"] == 0
 
@@ -120,16 +121,26 @@ def test_clock_jump_is_flagged_and_time_alignment_recovers(rig):
     assert _host_time_offset(rig, "foot_r", 700) < 0.02
 
 
-def test_device_reboot_counter_reset_and_wakeup(rig):
+def test_device_reboot_in_the_stream_is_configured_again(rig):
+    """A device that restarts with the port open (counter reset, WakeUp, then measuring on its own):
+    the host sees the WakeUp, closes and reopens the port and runs the whole conversation again."""
     samples = rig.samples["foot_l"]
-    assert _indices(samples) == list(range(N))
+    got = _indices(samples)
     _assert_intact("foot_l", samples)
+    assert got[:800] == list(range(800)) and got[-1] == N - 1
+    # Lost: what streamed while the port was closed, reopened (back-off 0.2 s) and configured.
+    lost = sorted(set(range(N)) - set(got))
+    assert lost and lost[0] >= 800 and len(lost) <= 1.5 * RATE
+    assert lost == list(range(lost[0], lost[-1] + 1))
+    port = rig.record.ports[SEGMENTS.index("foot_l")]
+    assert port.port.connects == 2 and port.port.disconnects == 1 and "WakeUp" in port.port.last_error
+    host_bytes = {name: st.host_bytes for name, st in rig.replay.items()}
+    assert host_bytes["foot_l"] == 2 * host_bytes["pelvis"] > 0  # the conversation ran twice
     st = rig.stats["foot_l"]
-    assert st["clock_jumps"] == 1 and st["other_messages"] >= 1  # the in-stream WakeUp, skipped
-    assert [sample_index(s.gyr_rad_s) for s in samples if s.flags & SampleFlag.CLOCK_JUMP] == [800]
+    assert st["clock_jumps"] == 1 and st["wakeups"] == 1
     seq = [s.seq for s in samples]
     assert seq == sorted(seq) and len(set(seq)) == len(seq)  # unwrapped counter stays monotonic
-    assert _host_time_offset(rig, "foot_l", 800) < 0.02
+    assert _host_time_offset(rig, "foot_l", lost[-1]) < 0.02
 
 
 def test_imu_missing_from_the_start(tmp_path):
@@ -148,8 +159,9 @@ def _unplug_case(tmp_path, outage_s: float, reboot: bool = False):
     """thigh_r unplugged at 2 s for ``outage_s``; with ``reboot`` the device comes back with its
     counter and clock restarted (a power cycle that re-enumerates the USB port)."""
     seconds = outage_s + 6.0
-    back = int((2.0 + outage_s) * RATE)
-    faults = [Fault("thigh_r", "reboot", at=back)] if reboot else []
+    # The restart happens while unplugged (its recorded WakeUp falls in the outage and is skipped;
+    # the replayed device announces itself with WakeUp when it is plugged in again).
+    faults = [Fault("thigh_r", "reboot", at=int((2.0 + outage_s / 2) * RATE))] if reboot else []
     capture = write_capture(tmp_path / "c.kcap", seconds, faults)
     res = replay_and_record(capture, tmp_path, speed=1.0, timeout_s=seconds + 30,
                             unplug=[Unplug("thigh_r", at_s=2.0, duration_s=outage_s)])

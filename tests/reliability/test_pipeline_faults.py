@@ -7,6 +7,8 @@ One simulated treadmill walk (26 s) with, at once:
   cable is pulled), which affects the left ankle only;
 * shank_r sending 0.1 s of NaN samples at 8 s (flagged INVALID by the decoder, skipped by the grid,
   bridged by interpolation: no output disturbance).
+* on every port, the simulator's wire faults: garbage bursts (1 per s) and bit flips (2e-5 per byte),
+  counted per sensor in health.
 
 These tests run the full estimator and take about a minute on a loaded machine: ``--runslow``.
 """
@@ -66,7 +68,7 @@ def run(tmp_path_factory):
     from kinestream.sim import simulate, write_recording
 
     tmp = tmp_path_factory.mktemp("pipefaults")
-    rec = write_recording(simulate("treadmill", 26.0, seed=3), tmp / "sim")
+    rec = write_recording(simulate("treadmill", 26.0, seed=3), tmp / "sim", faults="garbage=1,bitflips=2e-5")
     faulty = cut_port(rec / "recording.kcap", tmp / "faulty.kcap", "foot_l", *OUT)
     records, health = [], []
     newest = [float("nan")]  # output time of the newest live record: "now" for a health snapshot
@@ -153,6 +155,8 @@ def test_sensor_outage_is_reported_in_health(run):
     after = run["health"][-1][1]["sensors"]["foot_l"]
     assert after["connected"] is True and "message" not in after
     assert after["errors"] > 0  # the cut left lost samples and broken messages
+    # wire faults on every port: counted per sensor, and the pipeline took them in its stride
+    assert all(d["errors"] > 0 for d in run["health"][-1][1]["sensors"].values())
 
 
 @pytest.mark.xfail(strict=True, reason="estimator: the held values of a silent IMU still feed the "
