@@ -83,12 +83,13 @@ class LoopedRecordings:
                 src = open_recording(path)
                 self._current = src
                 self.laps += 1
-                last, step = 0.0, 0.005
+                last, newest, step = 0.0, 0.0, 0.005
                 for s in src:
                     t = s.t_s + offset
                     if t > self.limit_s:
                         self._finish(src)
                         return
+                    newest = max(newest, s.t_s)
                     if s.segment == "pelvis":
                         if 0.0 < s.t_s - last < 0.05:
                             step = s.t_s - last
@@ -96,7 +97,8 @@ class LoopedRecordings:
                         self.t_s = t
                     yield replace(s, t_s=t)
                 self._finish(src)
-                offset += last + step  # the next lap starts one sample period later
+                # The next lap starts one sample period after the newest sample of any segment.
+                offset += newest + step
 
     def _finish(self, src) -> None:
         for seg, d in src.stats.items():
