@@ -106,8 +106,12 @@ def _signals(t, R, acc, gyr, rate_hz, step) -> _Signals:
     return _Signals(t[sl], R[sl], f[sl], w[sl], _K(w[sl], wdot[sl]))
 
 
-def init_joint(prox: _Signals, dist: _Signals) -> JointInit:
-    """Relative heading (ψ0, ψ̇) of the distal IMU and both joint-centre vectors (step 1)."""
+def init_joint(prox: _Signals, dist: _Signals,
+               known: tuple[np.ndarray, np.ndarray] | None = None) -> JointInit:
+    """Relative heading (ψ0, ψ̇) of the distal IMU and both joint-centre vectors (step 1).
+
+    With ``known`` (s_P, s_D) from a calibration only the heading is estimated.
+    """
     t0 = prox.t[0]
     tt = prox.t - t0
     fP = np.einsum("nij,nj->ni", prox.R, prox.f)
@@ -116,20 +120,23 @@ def init_joint(prox: _Signals, dist: _Signals) -> JointInit:
     RK_D = dist.R @ dist.K
 
     def residual(x):
-        psi0, rate, sp, sd = x[0], x[1], x[2:5], x[5:8]
+        psi0, rate = x[0], x[1]
+        sp, sd = (x[2:5], x[5:8]) if known is None else known
         Rz = rot_z(psi0 + rate * tt)
         a_p = fP + RK_P @ sp
         a_d = np.einsum("nij,nj->ni", Rz, fD + RK_D @ sd)
+        if known is not None:
+            return (a_p - a_d).ravel()
         return np.concatenate([(a_p - a_d).ravel(), VECTOR_PULL * x[2:8]])
 
     best = None
     for psi0 in HEADING_GRID:
-        x0 = np.zeros(8)
+        x0 = np.zeros(8 if known is None else 2)
         x0[0] = psi0
         sol = least_squares(residual, x0, method="lm", max_nfev=400)
         if best is None or sol.cost < best.cost:
             best = sol
-    x = best.x
+    x = best.x if known is None else np.concatenate([best.x, known[0], known[1]])
     n = len(tt)
     rms = float(np.sqrt(2.0 * best.cost / (3 * n)))
     psi0 = float(np.arctan2(np.sin(x[0]), np.cos(x[0])))
@@ -180,7 +187,10 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
         for (joint, vp, vd), p_seg, d_seg in zip(names, chain[:-1], chain[1:], strict=True):
             sp = _signals(t_s, R[p_seg], acc[p_seg], gyr[p_seg], rate_hz, step)
             sd = _signals(t_s, R[d_seg], acc[d_seg], gyr[d_seg], rate_hz, step)
-            ji = init_joint(sp, sd)
+            kn = None
+            if vectors_known and vp in vectors_known and vd in vectors_known:
+                kn = (np.asarray(vectors_known[vp], float), np.asarray(vectors_known[vd], float))
+            ji = init_joint(sp, sd, kn)
             R[d_seg] = rot_z(ji.psi0_rad + ji.psi_rate_rad_s * (t_s - t_s[0])) @ R[d_seg]
             sd = _signals(t_s, R[d_seg], acc[d_seg], gyr[d_seg], rate_hz, step)
             ji.axis_prox, ji.axis_dist, ji.axis_ratio = hinge_axes(sp, sd)

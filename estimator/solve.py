@@ -43,7 +43,9 @@ class SolveOptions:
         window_s: window length, s (the paper cut 30 min into ~30 s subsets).
         model: graph structure and noise.
         max_iterations: LM iteration cap per run.
-        rel_tol, abs_tol: LM relative / absolute error-decrease tolerances (paper: 1e-4, 1e-6).
+        rel_tol, abs_tol: LM relative / absolute error-decrease tolerances (paper: 1e-4, 1e-6; the
+            relative one is 1e-3 here: the last 0.1 % of the error is a slow tail along weakly observed
+            directions that costs many iterations for a very small change of the solution).
         drift_threshold_deg_s: hip I/E slope above which the drift heuristic restarts, deg/s.
         max_restarts: cap on drift restarts per window.
         lambda_floor: lower bound of the LM damping (LM starts at max(1e-3, floor)).
@@ -52,8 +54,8 @@ class SolveOptions:
 
     window_s: float = 30.0
     model: ModelOptions = field(default_factory=ModelOptions)
-    max_iterations: int = 60
-    rel_tol: float = 1e-4
+    max_iterations: int = 40
+    rel_tol: float = 1e-3
     abs_tol: float = 1e-6
     drift_threshold_deg_s: float = 0.05
     max_restarts: int = 3
@@ -158,8 +160,21 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, opts: SolveOpti
     p.setVerbosityLM(opts.lm_verbosity)
     p.setOrderingType("METIS")
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, p)
-    result = opt.optimize()
-    return result, opt.iterations(), graph.error(result)
+    # iterate by hand: the paper's stopping rule (absolute decrease <= abs_tol or relative decrease
+    # <= rel_tol) and one debug line per iteration
+    err = opt.error()
+    iters = 0
+    while iters < opts.max_iterations:
+        opt.iterate()
+        iters += 1
+        new_err = opt.error()
+        log.debug("LM iteration %d: error %.4g, lambda %.1e", iters, new_err, opt.lambda_())
+        dec = err - new_err
+        err = new_err
+        if not np.isfinite(new_err) or dec <= opts.abs_tol or dec <= opts.rel_tol * max(err, 1e-300):
+            break
+    result = opt.values()
+    return result, iters, graph.error(result)
 
 
 def _extract(values: gtsam.Values, kf: np.ndarray, opts: ModelOptions, pelvis_up,
