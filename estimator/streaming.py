@@ -103,6 +103,10 @@ class StreamingOptions:
             ``motion_rate_rad_s``): headings and joint vectors are not observable while standing.
         motion_rate_rad_s: rate threshold of "movement", rad/s.
         max_warmup_s: the warm-up buffer slides beyond this length while the subject keeps still.
+        hip_drift: run the streaming hip I/E drift mechanism (:class:`HipDriftDetector` + soft factor).
+        hip_drift_window_s / hip_drift_threshold_deg_s: detector window (s) and slope threshold (deg/s,
+            the offline solve's value).
+        hip_drift_sigma_deg: sigma of the soft hip-rotation prior while a drift is detected, deg.
         converge_s: streaming time after which a self-calibration counts as ``calibrated``.
         reanchor_s: restart period of the smoother (bounded information on the statics).
         relinearize_threshold: iSAM2 relinearisation threshold (tangent-space units).
@@ -128,6 +132,10 @@ class StreamingOptions:
     motion_rate_rad_s: float = 1.0
     max_warmup_s: float = 120.0
     converge_s: float = 120.0
+    hip_drift: bool = True
+    hip_drift_window_s: float = 30.0
+    hip_drift_threshold_deg_s: float = 0.05
+    hip_drift_sigma_deg: float = 8.0
     reanchor_s: float = 120.0
     live_rate_hz: float = 100.0
     relinearize_threshold: float = 0.2
@@ -178,6 +186,8 @@ def _probe_signs() -> np.ndarray:
 
 
 _SIGNS = _probe_signs()
+#: sign of the clinical hip rotation relative to c, per side (from the shared conventions)
+_HIP_SIGN = {j.side: float(_SIGNS[i][2]) for i, j in enumerate(JOINTS) if j.name == "hip"}
 _PROX = np.array([_SEG_INDEX[j.proximal] for j in JOINTS])
 _DIST = np.array([_SEG_INDEX[j.distal] for j in JOINTS])
 
@@ -227,6 +237,97 @@ def _project_so3(R: np.ndarray) -> np.ndarray:
     return U @ D @ Vt
 
 
+# ------------------------------------------------------------------------------------ hip I/E drift
+def hip_rotation_rad(R_pelvis: np.ndarray, R_thigh: np.ndarray, M_pelvis: np.ndarray, M_thigh: np.ndarray,
+                     sign: float) -> float:
+    """Clinical hip rotation (rad) from IMU orientations and anatomical frames (c of R = Rx Ry Rz)."""
+    rel = (R_pelvis @ M_pelvis).T @ (R_thigh @ M_thigh)
+    return sign * math.atan2(-rel[0, 1], rel[0, 0])
+
+
+def hip_rotation_factor(key_pelvis: int, key_thigh: int, M_pelvis: np.ndarray, M_thigh: np.ndarray,
+                        sign: float, target_rad: float, sigma_rad: float) -> gtsam.CustomFactor:
+    """Soft prior (dim 1, rad) pulling the clinical hip rotation at one keyframe toward ``target_rad``.
+
+    Keys: pelvis and thigh IMU poses (Pose3). Jacobians by central differences on the rotation
+    tangents (the residual does not depend on positions).
+    """
+    Mp, Mt = np.array(M_pelvis), np.array(M_thigh)
+    eps = 1e-6
+
+    def value(Rp, Rt):
+        d = hip_rotation_rad(Rp, Rt, Mp, Mt, sign) - target_rad
+        return math.atan2(math.sin(d), math.cos(d))
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        Rp = values.atPose3(this.keys()[0]).rotation().matrix()
+        Rt = values.atPose3(this.keys()[1]).rotation().matrix()
+        e = value(Rp, Rt)
+        if jacobians is not None:
+            for j, (R0, other, first) in enumerate(((Rp, Rt, True), (Rt, Rp, False))):
+                J = np.zeros((1, 6))
+                for a in range(3):
+                    w = np.zeros(3)
+                    w[a] = eps
+                    Rplus = R0 @ Rotation.from_rotvec(w).as_matrix()
+                    Rminus = R0 @ Rotation.from_rotvec(-w).as_matrix()
+                    if first:
+                        ep, em = value(Rplus, other), value(Rminus, other)
+                    else:
+                        ep, em = value(other, Rplus), value(other, Rminus)
+                    J[0, a] = (ep - em) / (2 * eps)
+                jacobians[j] = J
+        return np.array([e])
+
+    return gtsam.CustomFactor(iso(1, sigma_rad), [key_pelvis, key_thigh], error)
+
+
+class HipDriftDetector:
+    """Streaming replacement of the batch hip I/E restart heuristic (model.md §10.3).
+
+    Fed with the refined hip rotation of each side (deg, one value per refined keyframe), it keeps
+    a least-squares line over the last ``window_s`` seconds. While ``|slope|`` exceeds
+    ``threshold_deg_s`` the side is *drifting*, and :attr:`target_deg` is the window's mean: the
+    estimator then adds :func:`hip_rotation_factor` soft priors toward it on the new keyframes,
+    which removes the trend (as the heuristic's zero-slope restart does) but lets ordinary
+    within-stride rotation through (sigma of several degrees).
+    """
+
+    def __init__(self, window_s: float = 30.0, threshold_deg_s: float = 0.05, min_s: float = 10.0) -> None:
+        self.window_s, self.threshold, self.min_s = float(window_s), float(threshold_deg_s), float(min_s)
+        self._t = {s: collections.deque() for s in ("r", "l")}
+        self._v = {s: collections.deque() for s in ("r", "l")}
+        self.slope_deg_s = {"r": math.nan, "l": math.nan}
+        self.drifting = {"r": False, "l": False}
+        self.target_deg = {"r": math.nan, "l": math.nan}
+        self.triggers = 0
+
+    def push(self, t_s: float, ie_deg: dict[str, float]) -> None:
+        for side, v in ie_deg.items():
+            if not math.isfinite(v):
+                continue
+            tq, vq = self._t[side], self._v[side]
+            if vq:  # unwrap against the previous value
+                v = vq[-1] + (v - vq[-1] + 180.0) % 360.0 - 180.0
+            tq.append(t_s)
+            vq.append(v)
+            while tq and tq[0] < t_s - self.window_s:
+                tq.popleft()
+                vq.popleft()
+            if tq[-1] - tq[0] < self.min_s:
+                continue
+            t = np.asarray(tq) - tq[0]
+            y = np.asarray(vq)
+            m = float(np.polyfit(t, y, 1)[0])
+            self.slope_deg_s[side] = m
+            was = self.drifting[side]
+            self.drifting[side] = abs(m) > self.threshold
+            if self.drifting[side]:
+                self.target_deg[side] = float(np.mean(y))
+                if not was:
+                    self.triggers += 1
+
+
 # ------------------------------------------------------------------------------------ the estimator
 @dataclass
 class _Keyframe:
@@ -264,6 +365,8 @@ class StreamingEstimator:
         self._foot_M = foot_M
         self._warm: list[GridStep] = []
         self._warm_moving: collections.deque[bool] = collections.deque()
+        self.drift = HipDriftDetector(self.opts.hip_drift_window_s, self.opts.hip_drift_threshold_deg_s)
+        self.drift_factors = 0
         self._moving_n = 0
         self._steps: collections.deque[GridStep] = collections.deque()  # not yet refined
         self._step_count = 0
@@ -436,7 +539,10 @@ class StreamingEstimator:
 
     def _update_M(self) -> None:
         st = self._statics
-        M = frames.static_frames(st.vectors, st.axes, st.pelvis_up)
+        # self-calibrated from ordinary walking, the hip centres are not identifiable (paper §2), so
+        # the pelvis right axis comes from the shared hip flexion axis instead of the hip-centre line
+        right = st.axes["hip@pelvis"] if self.known is None and "hip@pelvis" in st.axes else None
+        M = frames.static_frames(st.vectors, st.axes, st.pelvis_up, pelvis_right=right)
         M.update(self._foot_M)
         self._M = np.stack([M[s] for s in SEGMENTS])
 
@@ -534,6 +640,15 @@ class StreamingEstimator:
             for key in (K.pose(seg, k), K.vel(seg, k), K.angvel(seg, k)):
                 ts.insert((key, kf.stamp))
         add_keyframe_factors(graph, k, {s: step.gyr[i] for i, s in enumerate(SEGMENTS)}, self.opts.model)
+        if self.opts.hip_drift:
+            for side, sign in _HIP_SIGN.items():
+                if self.drift.drifting[side]:
+                    th = _SEG_INDEX[f"thigh_{side}"]
+                    graph.add(hip_rotation_factor(
+                        K.pose("pelvis", k), K.pose(f"thigh_{side}", k), self._M[0], self._M[th], sign,
+                        math.radians(self.drift.target_deg[side]),
+                        math.radians(self.opts.hip_drift_sigma_deg)))
+                    self.drift_factors += 1
         # weak prior on the pelvis velocity: the common velocity of all IMUs is a gauge that only the
         # first keyframe's prior fixes; without it the window becomes ill-conditioned after a while
         graph.add(gtsam.PriorFactorVector(K.vel("pelvis", k), np.zeros(3),
@@ -740,6 +855,11 @@ class StreamingEstimator:
         while self._steps and self._steps[0].t_s < kf.t_s:
             steps.append(self._steps.popleft())
         self._last_refined_kf = kf
+        if self.opts.hip_drift and kf.D is not None and self._M is not None:
+            R = kf.D @ kf.R_fused
+            self.drift.push(kf.t_s, {side: math.degrees(hip_rotation_rad(
+                R[0], R[_SEG_INDEX[f"thigh_{side}"]], self._M[0], self._M[_SEG_INDEX[f"thigh_{side}"]], sgn))
+                for side, sgn in _HIP_SIGN.items()})
         if not steps:
             return []
         if prev is None:

@@ -80,6 +80,8 @@ def run_command(
     init_s: float = typer.Option(5.0, "--init-s",
                                  help="Warm-up with a calibration or saved state (heading alignment), s."),
     lag_s: float = typer.Option(2.0, "--lag-s", help="Fixed-lag window, s."),
+    hip_drift: bool = typer.Option(True, "--hip-drift/--no-hip-drift",
+                                   help="Streaming hip I/E drift detector + soft factor."),
 ) -> None:
     """Estimate joint angles from live ports or a recording, continuously."""
     from kinestream.estimator.streaming import StreamingEstimator, StreamingOptions, statics_from_doc
@@ -106,7 +108,7 @@ def run_command(
         if state_dir is None:
             state_dir = cfg.estimator.state_dir
     store = StateStore(state_dir) if state_dir is not None else None
-    opts = StreamingOptions(selfcal_s=selfcal_s, init_s=init_s, lag_s=lag_s)
+    opts = StreamingOptions(selfcal_s=selfcal_s, init_s=init_s, lag_s=lag_s, hip_drift=hip_drift)
     statics, foot, cal_state = None, None, CalibrationState.CALIBRATED
     saved = store.load() if store is not None else None
     if calibration is not None:

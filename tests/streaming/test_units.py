@@ -1,0 +1,98 @@
+"""Small parts of the streaming path: grid assembly, drift detector, hip-rotation factor, state store."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
+from kinestream.estimator.streaming import HipDriftDetector, angles_deg, hip_rotation_factor, hip_rotation_rad
+from kinestream.grid import GridAssembler
+from kinestream.records import ImuSample, SampleFlag
+from kinestream.state_store import StateStore
+
+
+def _s(seg: str, t: float, v: float, flags=SampleFlag.NONE) -> ImuSample:
+    return ImuSample(seg, t, t, np.full(3, v), np.full(3, -v), 0, flags)
+
+
+def test_grid_interpolates_other_imus_to_pelvis_times():
+    g = GridAssembler()
+    out = []
+    for k in range(5):
+        t = k * 0.005
+        out += g.push(_s("pelvis", t, t), 0.0)
+        for seg in SEGMENTS[1:]:
+            out += g.push(_s(seg, t + 0.002, t + 0.002), 0.0)  # 2 ms late clocks
+    assert [round(r.t_s, 4) for r in out] == [0.0, 0.005, 0.01, 0.015, 0.02]
+    for r in out[1:]:  # (the first step has no earlier sample to interpolate from: nearest value)
+        # linear signals: interpolation is exact at the pelvis time
+        assert np.allclose(r.acc[1:], r.t_s) and np.allclose(r.gyr[1:], -r.t_s)
+        assert r.stale == ()
+
+
+def test_grid_holds_a_silent_imu_and_skips_invalid_samples():
+    g = GridAssembler(max_wait_s=0.05)
+    out = []
+    for k in range(40):
+        t = k * 0.005
+        out += g.push(_s("pelvis", t, 1.0), 0.0)
+        for seg in SEGMENTS[1:]:
+            if seg == "foot_l" and t > 0.05:
+                continue  # foot_l goes silent
+            out += g.push(_s(seg, t, 2.0), 0.0)
+    out += g.push(_s("thigh_r", 1.0, 5.0, SampleFlag.INVALID), 0.0)
+    assert g.skipped == 1
+    assert len(out) >= 25  # the grid did not stall behind the silent IMU
+    assert any("foot_l" in r.stale for r in out)
+    assert np.allclose(out[-1].acc[SEGMENTS.index("foot_l")], 2.0)  # last value held
+
+
+def test_drift_detector_triggers_on_a_trend_only():
+    det = HipDriftDetector(window_s=30.0, threshold_deg_s=0.05)
+    rng = np.random.default_rng(0)
+    for t in np.arange(0, 40, 0.1):
+        osc = 5.0 * math.sin(2 * math.pi * t / 1.1)
+        det.push(float(t), {"r": osc + 0.2 * t + rng.normal(0, 0.3), "l": osc + rng.normal(0, 0.3)})
+    assert det.drifting["r"] and not det.drifting["l"]
+    assert det.slope_deg_s["r"] == pytest.approx(0.2, abs=0.02)
+    # target: the mean of the last 30 s of the drifting side
+    assert det.target_deg["r"] == pytest.approx(0.2 * 25.0, abs=0.6)
+
+
+def test_hip_rotation_matches_the_angle_table_and_the_factor_pulls_it():
+    R = Rotation.random(7, random_state=4).as_matrix()
+    M = Rotation.random(7, random_state=5).as_matrix()
+    a = angles_deg(R[None], M)[0]
+    for side, seg, sign in (("r", 1, 1.0), ("l", 2, -1.0)):
+        assert math.degrees(hip_rotation_rad(R[0], R[seg], M[0], M[seg], sign)) == pytest.approx(
+            a[ANGLE_COLUMNS.index(f"hip_rotation_{side}")], abs=1e-9)
+    # a tiny graph: the thigh pose is free except for the soft prior toward a 10 deg lower rotation
+    kp, kt = gtsam.symbol("x", 0), gtsam.symbol("x", 1)
+    ie0 = hip_rotation_rad(R[0], R[1], M[0], M[1], 1.0)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(kp, gtsam.Pose3(gtsam.Rot3(R[0]), np.zeros(3)),
+                                     gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+    graph.add(gtsam.PriorFactorPose3(kt, gtsam.Pose3(gtsam.Rot3(R[1]), np.zeros(3)),
+                                     gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
+    graph.add(hip_rotation_factor(kp, kt, M[0], M[1], 1.0, ie0 - math.radians(10.0), math.radians(0.5)))
+    v = gtsam.Values()
+    v.insert(kp, gtsam.Pose3(gtsam.Rot3(R[0]), np.zeros(3)))
+    v.insert(kt, gtsam.Pose3(gtsam.Rot3(R[1]), np.zeros(3)))
+    res = gtsam.LevenbergMarquardtOptimizer(graph, v).optimize()
+    ie1 = hip_rotation_rad(R[0], res.atPose3(kt).rotation().matrix(), M[0], M[1], 1.0)
+    assert math.degrees(ie0 - ie1) == pytest.approx(10.0, abs=0.3)
+
+
+def test_state_store_round_trip_and_corrupt_file(tmp_path):
+    store = StateStore(tmp_path / "st")
+    assert store.load() is None
+    store.save({"schema": "x", "vectors_m": {"a": [1.0, 2.0, 3.0]}})
+    assert store.load()["vectors_m"]["a"] == [1.0, 2.0, 3.0]
+    assert not list((tmp_path / "st").glob("*.tmp"))
+    store.path.write_text("{ not json")
+    assert store.load() is None
