@@ -127,7 +127,10 @@ class FusionStage:
     """One :class:`~kinestream.fusion.OrientationFilter` per IMU, stepped on the grid.
 
     ``update(step)`` returns ``(R (7, 3, 3) IMU→nav, gyro bias (7, 3) rad/s)``, or None until every
-    filter is initialised.
+    filter is initialised. The held values of a silent IMU (``step.stale``) are not filtered: its
+    filter keeps its last state and, when samples return, treats the silence as a gap (no
+    integration across it, attitude uncertainty inflated), so it re-converges instead of having
+    integrated a frozen rate.
     """
 
     def __init__(self, params: FusionParams | None = None) -> None:
@@ -140,9 +143,11 @@ class FusionStage:
         ok = True
         t = step.t_s
         acc, gyr = step.acc.tolist(), step.gyr.tolist()
+        stale = step.stale
         for i, f in enumerate(self.filters):
-            a, g = acc[i], gyr[i]
-            f.step(t, a[0], a[1], a[2], g[0], g[1], g[2], 0)
+            if not (stale and SEGMENTS[i] in stale):
+                a, g = acc[i], gyr[i]
+                f.step(t, a[0], a[1], a[2], g[0], g[1], g[2], 0)
             if not f.initialized:
                 ok = False
                 continue

@@ -21,7 +21,7 @@ from kinestream.sim import simulate, write_recording
 from kinestream.sources import CaptureSource
 
 RATE = 200
-SECONDS = 6.0
+SECONDS = 7.0
 N = int(SECONDS * RATE)
 FAULTS = [
     Fault("thigh_r", "truncate", at=200, count=5),
@@ -134,8 +134,10 @@ def test_device_reboot_in_the_stream_is_configured_again(rig):
     assert lost == list(range(lost[0], lost[-1] + 1))
     port = rig.record.ports[SEGMENTS.index("foot_l")]
     assert port.port.connects == 2 and port.port.disconnects == 1 and "WakeUp" in port.port.last_error
+    # The conversation ran again: GoToConfig, ReqDID, SetOutputConfiguration, GoToMeasurement
+    # (40 bytes), plus WakeUpAck (5) if the device's WakeUp arrived after the reopen.
     host_bytes = {name: st.host_bytes for name, st in rig.replay.items()}
-    assert host_bytes["foot_l"] == 2 * host_bytes["pelvis"] > 0  # the conversation ran twice
+    assert host_bytes["pelvis"] == 45 and host_bytes["foot_l"] - 45 in (40, 45)
     st = rig.stats["foot_l"]
     assert st["clock_jumps"] == 1 and st["wakeups"] == 1
     seq = [s.seq for s in samples]

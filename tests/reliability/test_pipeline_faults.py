@@ -160,11 +160,11 @@ def test_sensor_outage_is_reported_in_health(run):
 
 
 @pytest.mark.xfail(strict=True, reason="estimator: the held values of a silent IMU still feed the "
-                                       "filters and the smoother, so its joints take longer than 3 s "
-                                       "to recover after it returns")
+                                       "smoother, so its joints take longer than 3 s to recover after "
+                                       "it returns (about 2 deg off for 6 s)")
 def test_affected_joints_recover_within_three_seconds(run):
     t, a = run["t"], run["a"]
     assert np.all(np.isfinite(a[t >= OUT[1] + 0.5][:, LEFT_ANKLE]))  # NaN only while out
     before = _shape_err(run, 9.0, OUT[0], LEFT_ANKLE)
-    after = _shape_err(run, OUT[1] + 3.0, 26.0, LEFT_ANKLE)
-    assert np.all(after < 2.0 * before + 1.0), (before, after)
+    after = _shape_err(run, OUT[1] + 3.0, OUT[1] + 6.0, LEFT_ANKLE)
+    assert np.all(after < before + 1.0), (before, after)  # back to the accuracy before the outage
