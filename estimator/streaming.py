@@ -672,7 +672,9 @@ class StreamingEstimator:
             self.updates += 1
         except RuntimeError as exc:
             self.failures += 1
-            log.warning("smoother update failed at %.2f s (%s); re-anchoring", step.t_s, exc)
+            text = " ".join(str(exc).split())
+            log.warning("smoother update failed at %.2f s (%s); re-anchoring", step.t_s,
+                        text[:text.find("Thrown")].strip() if "Thrown" in text else text[:200])
             self._kfs.append(kf)
             kf.D = D.copy()
             out += self._restart(step)

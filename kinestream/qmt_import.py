@@ -40,7 +40,7 @@ def load_qmt(path: str | os.PathLike) -> Recording:
     p = Path(path)
     try:
         m = sio.loadmat(p, squeeze_me=True, struct_as_record=False)
-    except (OSError, ValueError, NotImplementedError) as exc:
+    except (OSError, ValueError, NotImplementedError, sio.matlab.MatReadError) as exc:
         raise RecordingError(f"{p}: cannot read as a MATLAB file ({exc})") from None
     if "t" not in m:
         raise RecordingError(f"{p}: no time vector 't'; expected the qmt full-body example layout")
