@@ -12,15 +12,14 @@ reader's chunks in place of the capture's records.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 from collections.abc import Iterator
 
 from kinestream.config import BoxConfig
 from kinestream.drivers.serial_port import PortReader, PortSpec
-from kinestream.drivers.timealign import AlignParams, TimeAligner
+from kinestream.drivers.timealign import AlignParams
 from kinestream.drivers.xbus_device import configure_hook
-from kinestream.sources import CaptureSource, _Port
+from kinestream.sources import CaptureSource, PortSet, TimeMerger
 
 log = logging.getLogger(__name__)
 
@@ -39,31 +38,21 @@ class LiveSource(CaptureSource):
     """
 
     def __init__(self, config: BoxConfig, stop: threading.Event | None = None, reorder_s: float = 0.05,
-                 align: AlignParams | None = None, configure: bool = True, poll_s: float = 0.2) -> None:
-        from kinestream.drivers.khub import KhubParser
-        from kinestream.drivers.xbus import XbusSampleDecoder
-
+                 align: AlignParams | None = None, configure: bool = True, poll_s: float = 0.2,
+                 max_hold_s: float = 3.0) -> None:
         self.path = config.source
         self.config = config
-        self.manifest = {"ports": config.manifest_ports(), "box_id": config.box_id}
-        self._ports = {}
-        for index, pc in enumerate(config.ports):
-            if pc.protocol == "xbus":
-                dec = XbusSampleDecoder(pc.segment, rate_hz=float(pc.output_rate_hz or 200))
-                self._ports[index] = _Port(index, "xbus", dec, f"xbus{index}", {pc.segment: None})
-            else:
-                self._ports[index] = _Port(index, "khub", KhubParser(dict(pc.sensors)), f"khub{index}",
-                                           {seg: i for i, seg in pc.sensors.items()})
-        self.segments = config.segments
-        self.aligner = TimeAligner(reference="pelvis", params=align)
-        self._reorder_s = float(reorder_s)
-        self._heap = []
-        self._tie = 0
-        self._t_max = -math.inf
+        ports = config.manifest_ports()
+        self.manifest = {"ports": ports, "box_id": config.box_id}
+        rates = [pc.output_rate_hz for pc in config.ports if pc.protocol == "xbus" and pc.output_rate_hz]
+        self.portset = PortSet(ports, reference="pelvis", align=align,
+                               rate_hz=float(rates[0]) if rates else 200.0, where=str(config.source))
+        self.segments = self.portset.segments
+        self.aligner = self.portset.aligner
+        self._merger = TimeMerger(reorder_s, max_hold_s)
         self._ready = []
         self._ready_pos = 0
         self._done = False
-        self.unknown_port_records = 0
         self._stop = stop if stop is not None else threading.Event()
         self._poll_s = float(poll_s)
         specs = [PortSpec(pc.name, pc.path, pc.baud) for pc in config.ports]
@@ -73,8 +62,9 @@ class LiveSource(CaptureSource):
         self._records = self._chunks()
 
     def _chunks(self) -> Iterator:
-        wakeups = dict.fromkeys(self._ports, 0)
-        xbus = {i: p.decoder for i, p in self._ports.items() if p.protocol == "xbus" and self._configure}
+        ports = self.portset._ports
+        wakeups = dict.fromkeys(ports, 0)
+        xbus = {i: p.decoder for i, p in ports.items() if p.protocol == "xbus" and self._configure}
         while not self._stop.is_set():
             chunk = self.reader.get(self._poll_s)
             if chunk is not None:

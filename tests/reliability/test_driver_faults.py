@@ -223,3 +223,48 @@ def test_simulator_garbage_and_bitflips_are_counted_rest_intact(tmp_path):
         assert res.stats[seg]["counter_gaps"] == len(ref[seg]) - len(samples)
     # A flipped bit costs the message it is in (and at most the next one while resynchronising).
     assert 0 < lost <= 2 * bad_checksums + 7
+
+
+def test_live_source_configures_a_restarted_device_again(tmp_path):
+    """The pipeline's live source over ptys: a device restarting in the stream is reopened and
+    configured again; the other ports keep flowing; samples stay on the output time base."""
+    import threading
+    import time
+
+    from ptyrig import box_for
+
+    from kinestream.live_source import LiveSource
+    from kinestream.replay import Replayer
+
+    capture = write_capture(tmp_path / "c.kcap", 5.0, [Fault("foot_l", "reboot", at=400)])
+    got: dict[str, list] = {}
+    with Replayer(capture, tmp_path / "pty", speed=1.0) as rp:
+        stop = threading.Event()
+        src = LiveSource(box_for(rp), stop=stop)
+
+        def consume() -> None:
+            for s in src:
+                got.setdefault(s.segment, []).append(s)
+
+        thread = threading.Thread(target=consume, daemon=True)
+        thread.start()
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and not all(s.state == "done" for s in rp.status()):
+            time.sleep(0.05)
+        time.sleep(0.3)
+        status = {s.name: s for s in src.reader.status()}
+        stats = src.stats
+        stop.set()
+        thread.join(10)
+        src.close()
+    assert status["foot_l"].connects == 2 and "WakeUp" in status["foot_l"].last_error
+    assert stats["foot_l"]["wakeups"] == 1 and stats["foot_l"]["clock_jumps"] == 1
+    assert all(status[s].connects == 1 for s in SEGMENTS if s != "foot_l")
+    idx = _indices(got["foot_l"])
+    assert idx[:400] == list(range(400)) and idx[-1] >= 990 and len(idx) >= 1000 - 1.5 * RATE
+    pel = {sample_index(s.gyr_rad_s): s.t_s for s in got["pelvis"]}
+    late = [abs(s.t_s - pel[n]) for s in got["foot_l"]
+            if (n := sample_index(s.gyr_rad_s)) >= 800 and n in pel]
+    assert late and np.median(late) < 0.02
+    for seg in SEGMENTS[:-1]:
+        assert len(got[seg]) >= 990, seg
