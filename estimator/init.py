@@ -209,31 +209,39 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
 
 
 def _set_axes(out: BodyInit, step: int) -> None:
-    """Axis values with anatomical signs (step 3)."""
+    """Axis values with anatomical signs (step 3).
+
+    Only the knee sign comes from motion (the knee flexes); every other sign is taken relative to a
+    knee axis, where possible inside one IMU frame (no heading needed): the thigh's hip axis agrees
+    with the thigh's knee axis, the shank's ankle axis with the shank's knee axis; the pelvis hip
+    axis agrees in nav with both thighs' knee axes, the foot ankle axis with the shank ankle axis.
+    """
     R, vec = out.R, out.vectors
-    hip_pelvis = []
+    right_nav = []
     for side in ("r", "l"):
         th, sh, ft = f"thigh_{side}", f"shank_{side}", f"foot_{side}"
         knee = out.joints[f"knee_{side}"]
-        k_t = knee.axis_prox
         z_t = np.einsum("nij,j->ni", R[th][::step], vec[f"{th}>hip_{side}"] - vec[f"{th}>knee_{side}"])
         z_s = np.einsum("nij,j->ni", R[sh][::step], vec[f"{sh}>knee_{side}"] - vec[f"{sh}>ankle_{side}"])
-        k_nav = np.einsum("nij,j->ni", R[th][::step], k_t)
+        k_nav = np.einsum("nij,j->ni", R[th][::step], knee.axis_prox)
         flex_cue = float(np.mean(np.einsum("ni,ni->n", np.cross(z_t, z_s), k_nav)))
         sign = -1.0 if flex_cue > 0 else 1.0
         k_t, k_s = sign * knee.axis_prox, sign * knee.axis_dist
         out.axes[f"knee_{side}@{th}"] = k_t
         out.axes[f"knee_{side}@{sh}"] = k_s
-        right_nav_t = _mean_nav(R[th][::step], k_t)
-        right_nav_s = _mean_nav(R[sh][::step], k_s)
+        right_nav.append(_mean_nav(R[th][::step], k_t))
         hip = out.joints[f"hip_{side}"]
-        s = 1.0 if _mean_nav(R[th][::step], hip.axis_dist) @ right_nav_t > 0 else -1.0
-        out.axes[f"hip_{side}@{th}"] = s * hip.axis_dist
-        hip_pelvis.append(s * hip.axis_prox)
+        out.axes[f"hip_{side}@{th}"] = hip.axis_dist if hip.axis_dist @ k_t > 0 else -hip.axis_dist
         ank = out.joints[f"ankle_{side}"]
-        s = 1.0 if _mean_nav(R[sh][::step], ank.axis_prox) @ right_nav_s > 0 else -1.0
-        out.axes[f"ankle_{side}@{sh}"] = s * ank.axis_prox
-        out.axes[f"ankle_{side}@{ft}"] = s * ank.axis_dist
+        k_as = ank.axis_prox if ank.axis_prox @ k_s > 0 else -ank.axis_prox
+        out.axes[f"ankle_{side}@{sh}"] = k_as
+        k_af = ank.axis_dist
+        if _mean_nav(R[ft][::step], k_af) @ _mean_nav(R[sh][::step], k_as) < 0:
+            k_af = -k_af
+        out.axes[f"ankle_{side}@{ft}"] = k_af
         log.debug("knee_%s sign cue %.3f", side, flex_cue)
-    k = hip_pelvis[0] + hip_pelvis[1]
+    right = right_nav[0] + right_nav[1]
+    axes_p = [out.joints[f"hip_{s}"].axis_prox for s in ("r", "l")]
+    axes_p = [a if _mean_nav(R["pelvis"][::step], a) @ right > 0 else -a for a in axes_p]
+    k = axes_p[0] + axes_p[1]
     out.axes["hip@pelvis"] = k / np.linalg.norm(k)

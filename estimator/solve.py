@@ -33,6 +33,9 @@ from kinestream.estimator.bodymodel import (
 log = logging.getLogger(__name__)
 
 HIP_VECTORS = ("pelvis>hip_r", "pelvis>hip_l", "thigh_r>hip_r", "thigh_l>hip_l")
+#: The pelvis right direction is the hip-centre line (paper Eq. 2) unless that line is further than
+#: this from the pelvis hip-flexion axis, deg (then the hip centres were not observable).
+PELVIS_LINE_TOL_DEG = 20.0
 
 
 @dataclass(frozen=True)
@@ -58,7 +61,7 @@ class SolveOptions:
     rel_tol: float = 1e-3
     abs_tol: float = 1e-6
     drift_threshold_deg_s: float = 0.05
-    max_restarts: int = 3
+    max_restarts: int = 2
     lm_verbosity: str = "SILENT"
     lambda_floor: float = 1e-3
 
@@ -185,8 +188,18 @@ def _extract(values: gtsam.Values, kf: np.ndarray, opts: ModelOptions, pelvis_up
     axes = {n: np.array(values.atUnit3(K.axis(n)).point3()) for n in used_axes(opts)}
     gb = {s: np.array(values.atConstantBias(K.bias(s)).gyroscope()) for s in SEGMENTS}
     ab = {s: np.array(values.atConstantBias(K.bias(s)).accelerometer()) for s in SEGMENTS}
-    if pelvis_right is True:
-        pelvis_right = axes.get("hip@pelvis")
+    k = axes.get("hip@pelvis")
+    if k is not None:
+        line = vecs["pelvis>hip_r"] - vecs["pelvis>hip_l"]
+        line = line / np.linalg.norm(line)
+        if pelvis_right is True or np.degrees(np.arccos(np.clip(line @ k, -1.0, 1.0))) > PELVIS_LINE_TOL_DEG:
+            if pelvis_right is not True:
+                log.info("hip-centre line is %.0f deg from the pelvis hip axis: the pelvis IMU barely "
+                         "rotated, so the hip centres are not located; pelvis right = hip axis",
+                         np.degrees(np.arccos(np.clip(line @ k, -1.0, 1.0))))
+            pelvis_right = k
+        else:
+            pelvis_right = None
     return R_kf, Statics(vecs, axes, pelvis_up, gb, ab, pelvis_right)
 
 

@@ -60,8 +60,11 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"wrote {output}: error {fit['error_initial']:.1f} -> {fit['error_final']:.1f} in "
                    f"{fit['iterations']} iterations, {fit['runtime_s']:.1f} s")
         for j, ex in cal.excitation.items():
-            typer.echo(f"  {j:8s} multi-DOF ratio {ex['ratio']:.2f}  "
-                       f"{'well excited' if ex['well_excited'] else 'NOT excited in several DOFs'}")
+            if j.startswith("hip"):
+                state = "well excited" if ex["well_excited"] else "NOT excited in several DOFs"
+            else:
+                state = "moved" if ex["moved"] else "did NOT move"
+            typer.echo(f"  {j:8s} multi-DOF ratio {ex['ratio']:.2f}  {state}")
         if not fit["converged"]:
             raise CalibrationError(f"calibration of {recording} did not converge (error "
                                    f"{fit['error_final']:.1f}); record the calibration task again")
