@@ -168,3 +168,56 @@ def test_affected_joints_recover_within_three_seconds(run):
     before = _shape_err(run, 9.0, OUT[0], LEFT_ANKLE)
     after = _shape_err(run, OUT[1] + 3.0, OUT[1] + 6.0, LEFT_ANKLE)
     assert np.all(after < before + 1.0), (before, after)  # back to the accuracy before the outage
+
+
+def test_kinestream_run_on_live_ports_with_an_unplugged_imu(tmp_path):
+    """Hardware in the loop: ``kinestream run box.toml`` reads seven replayed ptys (Xbus conversation
+    on every open); foot_l is unplugged for 3 s. The run stays up, says so on stderr, the left ankle
+    is NaN while foot_l is out and every other angle keeps flowing."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from ptyrig import box_for
+
+    from kinestream.replay import Replayer, Unplug
+    from kinestream.sim import simulate, write_recording
+
+    rec = write_recording(simulate("treadmill", 24.0, seed=6), tmp_path / "sim")
+    csv = tmp_path / "angles.csv"
+    with Replayer(rec / "recording.kcap", tmp_path / "pty", speed=1.0,
+                  unplug=[Unplug("foot_l", at_s=12.0, duration_s=3.0)]) as rp:
+        cfg = tmp_path / "box.toml"
+        lines = ['box_id = "hil"']
+        for p in box_for(rp).ports:
+            lines += ["[[ports]]", f'path = "{p.path}"', 'protocol = "xbus"', f'segment = "{p.segment}"']
+        cfg.write_text("\n".join(lines) + "\n")
+        proc = subprocess.Popen([sys.executable, "-m", "kinestream", "run", str(cfg), "--no-zenoh", "-o",
+                                 str(csv), "--selfcal-s", "5", "--state-dir", str(tmp_path / "state")],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 90
+            while time.monotonic() < deadline and not all(s.state == "done" for s in rp.status()):
+                assert proc.poll() is None, proc.stderr.read()[-3000:]
+                time.sleep(0.1)
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGTERM)
+            err = proc.communicate(timeout=120)[1]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 0 and "Traceback" not in err, err[-3000:]
+    assert "foot_l" in err and "disconnected" in err and "no samples since" in err
+    t, a = read_angle_csv(csv)
+    # SIGTERM ends the run at once; on a loaded machine it may be a few seconds behind the ports.
+    assert t[-1] > 18.0 and np.all(np.diff(t) > 0)
+    # The unplug is timed from foot_l's stream start (wall time); keep half a second off each end.
+    out = (t >= 12.5) & (t < 14.5)
+    assert out.sum() > 300
+    assert np.all(np.isnan(a[out][:, LEFT_ANKLE]))
+    # On a loaded machine a replayed port can stall for more than the grid's 0.25 s wait; its joints
+    # are then NaN for that moment too (correct: never stale), so "keeps flowing" is 90 % here.
+    assert np.isfinite(a[out][:, UNAFFECTED]).mean() > 0.9
+    back = (t >= 16.5) & (t < t[-1] - 1.0)  # back (reopened, configured) about 0.6 s after 15 s
+    assert np.isfinite(a[back][:, LEFT_ANKLE]).mean() > 0.9
