@@ -365,6 +365,7 @@ class StreamingEstimator:
         self._foot_M = foot_M
         self._warm: list[GridStep] = []
         self._warm_moving: collections.deque[bool] = collections.deque()
+        self._R_last: np.ndarray | None = None
         self.drift = HipDriftDetector(self.opts.hip_drift_window_s, self.opts.hip_drift_threshold_deg_s)
         self.drift_factors = 0
         self._moving_n = 0
@@ -519,10 +520,11 @@ class StreamingEstimator:
         if self._foot_M is None:
             self._foot_M = {f"foot_{s}": frames.foot_frame(bi.R[f"shank_{s}"], M[f"shank_{s}"],
                                                             bi.R[f"foot_{s}"]) for s in ("r", "l")}
-        self._update_M()
         # heading offsets of the fused orientations at the first warm-up step: initial corrections
         D0 = np.stack([bi.R[seg][0] @ Rf[seg][0].T for seg in SEGMENTS])
         self._D_live = np.stack([bi.R[seg][-1] @ Rf[seg][-1].T for seg in SEGMENTS])
+        self._R_last = np.stack([bi.R[seg][-1] for seg in SEGMENTS])
+        self._update_M()
         self.warmup_runtime_s = time.perf_counter() - t0
         log.info("warm-up over %.1f s of data (%s): %.2f s", t[-1] - t[0], self.state.value,
                  self.warmup_runtime_s)
@@ -541,7 +543,16 @@ class StreamingEstimator:
         st = self._statics
         # self-calibrated from ordinary walking, the hip centres are not identifiable (paper §2), so
         # the pelvis right axis comes from the shared hip flexion axis instead of the hip-centre line
-        right = st.axes["hip@pelvis"] if self.known is None and "hip@pelvis" in st.axes else None
+        right = None
+        if self.known is None and "hip@pelvis" in st.axes:
+            right = np.asarray(st.axes["hip@pelvis"], float)
+            # its sign from the knee axes (which point right by the flexion cue) seen in the pelvis
+            # frame at the newest orientation estimate: the hip axis' own sign is not reliable
+            R = self._R_last
+            if R is not None:
+                cue = sum(R[0].T @ R[_SEG_INDEX[f"thigh_{s}"]] @ st.axes[f"knee_{s}@thigh_{s}"] for s in "rl")
+                if float(cue @ right) < 0:
+                    right = -right
         M = frames.static_frames(st.vectors, st.axes, st.pelvis_up, pelvis_right=right)
         M.update(self._foot_M)
         self._M = np.stack([M[s] for s in SEGMENTS])
@@ -682,6 +693,7 @@ class StreamingEstimator:
         self._kfs.append(kf)
         self._read_estimate(kf)
         self._D_live = kf.D
+        self._R_last = kf.D @ kf.R_fused
         if step.t_s - self._last_quality_t >= self.opts.quality_every_s:
             self._last_quality_t = step.t_s
             self._quality(kf)
