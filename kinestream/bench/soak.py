@@ -220,7 +220,7 @@ def summarise(rows: list[dict]) -> list[str]:
     restarts = rows[-1]["smoother_restarts"] - rows[0]["smoother_restarts"]
     lines = [
         f"memory: {rows[0]['rss_mb']:.1f} -> {rows[-1]['rss_mb']:.1f} MB, slope {slope:+.2f} MB per hour "
-        f"of data ({'flat' if abs(slope) * 24 < 50 else 'GROWING'}: < 50 MB per 24 h)",
+        f"of data ({'flat' if slope * 24 < 50 else 'GROWING'}: < 50 MB growth per 24 h)",
         f"update time: first quarter {up_first:.3f} ms, last quarter {up_last:.3f} ms, ratio {ratio:.2f} "
         f"({'flat' if ratio < 1.25 else 'GROWING'}: < 1.25)",
         f"errors over {span_h:.2f} h of data: "

@@ -261,10 +261,11 @@ def test_live_source_configures_a_restarted_device_again(tmp_path):
     assert stats["foot_l"]["wakeups"] == 1 and stats["foot_l"]["clock_jumps"] == 1
     assert all(status[s].connects == 1 for s in SEGMENTS if s != "foot_l")
     idx = _indices(got["foot_l"])
-    assert idx[:400] == list(range(400)) and idx[-1] >= 990 and len(idx) >= 1000 - 1.5 * RATE
+    # (stopping the source drops what its 50 ms reorder buffer still holds)
+    assert idx[:400] == list(range(400)) and idx[-1] >= 975 and len(idx) >= 1000 - 1.5 * RATE
     pel = {sample_index(s.gyr_rad_s): s.t_s for s in got["pelvis"]}
     late = [abs(s.t_s - pel[n]) for s in got["foot_l"]
             if (n := sample_index(s.gyr_rad_s)) >= 800 and n in pel]
     assert late and np.median(late) < 0.02
     for seg in SEGMENTS[:-1]:
-        assert len(got[seg]) >= 990, seg
+        assert len(got[seg]) >= 975, seg
