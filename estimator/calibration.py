@@ -39,6 +39,8 @@ FORMAT = "kinestream-calibration/1"
 #: A joint counts as multi-DOF excited when the second singular value of its relative angular
 #: velocity is at least this fraction of the first (1-DOF hinge motion gives ~0).
 EXCITATION_RATIO = 0.35
+#: Hip and ankle hinge sigma during a calibration task, rad/s (multi-DOF motion is intended there).
+CALIBRATION_HINGE_SIGMA = 2.0
 
 
 @dataclass
@@ -175,6 +177,10 @@ def calibrate_arrays(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str,
     # the I/E drift heuristic assumes gait (no systematic hip rotation); a calibration task rotates
     # the hips on purpose, so it is not applied here
     opts = replace(opts or S.SolveOptions(), max_restarts=0)
+    # the task moves hips and ankles in all DOFs on purpose: their hinge terms only stay as a weak cue
+    nz = replace(opts.model.noise, hinge_sigma_hip=CALIBRATION_HINGE_SIGMA,
+                 hinge_sigma_ankle=CALIBRATION_HINGE_SIGMA)
+    opts = replace(opts, model=replace(opts.model, noise=nz))
     R_f, bg = S.fuse(t_s, acc, gyr)
     data = S.window_data(t_s, acc, gyr, bg, slice(None))
     res = S.solve_window(data, R_f, None, opts)

@@ -56,8 +56,8 @@ class NoiseParams:
     angvel_sigma: float = 2e-3
     joint_centre_sigma: float = 0.02
     hinge_sigma_knee: float = 0.3
-    hinge_sigma_hip: float = 2.0
-    hinge_sigma_ankle: float = 2.0
+    hinge_sigma_hip: float = 0.6
+    hinge_sigma_ankle: float = 0.6
     axis_prior_sigma: float = 0.3
     axis_prior_sigma_calibrated: float = 0.05
     vector_prior_sigma: float = 0.1
