@@ -269,8 +269,11 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
     t0, c0 = time.perf_counter(), time.process_time()
     rate = 1.0 / float(np.median(np.diff(data.t_s)))
     gyr_c = {s: data.gyr[s] - data.gyr_bias[s] for s in SEGMENTS}
+    # hip axes are always identified from the window itself: the hip is not a hinge, and the axis a
+    # multi-DOF calibration task finds is not the gait flexion axis (knee and ankle axes carry over)
+    axes_known = None if known is None else {n: a for n, a in known.axes.items() if not n.startswith("hip")}
     bi = init.initialise(data.t_s, data.acc, gyr_c, R_fused, rate,
-                         None if known is None else known.vectors, None if known is None else known.axes)
+                         None if known is None else known.vectors, axes_known)
     pelvis_up = frames.mean_up(data.acc["pelvis"]) if known is None else known.pelvis_up
     # pelvis right direction: hip-centre line unless the hips are not observable (see Statics)
     pelvis_right = None if known is None else (True if known.pelvis_right is not None else None)
@@ -287,6 +290,13 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
         priors = StaticPriors(dict(bi.vectors), dict(bi.axes),
                               {n: nz.vector_prior_sigma for n in bi.vectors},
                               {n: nz.axis_prior_sigma for n in bi.axes})
+    else:
+        priors = StaticPriors(dict(priors.vectors), dict(priors.axes), dict(priors.vector_sigma),
+                              dict(priors.axis_sigma))
+        for n in bi.axes:
+            if n.startswith("hip"):
+                priors.axes[n] = bi.axes[n]
+                priors.axis_sigma[n] = opts.model.noise.axis_prior_sigma
     wg = build_window(data, bi.R, bi.vectors, bi.axes, priors, opts.model)
     err0 = wg.graph.error(wg.values)
     values, iters, err = _lm(wg.graph, wg.values, opts)
