@@ -43,27 +43,29 @@ DEFAULT_REC = Path(__file__).resolve().parents[2].parent / "shared" / "recording
 
 
 class _Collect:
-    """Keeps refined/live angles in arrays (t, 18 angles) and RSS samples."""
+    """Angles to CSV files (so the benchmark itself holds no growing arrays) and RSS samples."""
 
-    def __init__(self, rss_every_s: float = 60.0) -> None:
-        self.t = {"live": [], "refined": []}
-        self.a = {"live": [], "refined": []}
+    def __init__(self, folder: Path, rss_every_s: float = 60.0) -> None:
+        import psutil
+
+        from kinestream.listeners import CsvListener
+
+        self.csv = {st: CsvListener(folder / f"{st}.csv", stage=st) for st in ("live", "refined")}
         self.rss: list[tuple[float, float]] = []
         self._rss_every = rss_every_s
         self._next_rss = 0.0
-        import psutil
-
         self._proc = psutil.Process()
 
-    def __call__(self, a) -> None:
-        self.t[a.stage].append(a.t_s)
-        self.a[a.stage].append(a.angles_deg)
+    def listeners(self) -> list:
+        return [*self.csv.values(), CallbackListener(self._on_angles)]
+
+    def _on_angles(self, a) -> None:
         if a.stage == "refined" and a.t_s >= self._next_rss:
             self._next_rss = a.t_s + self._rss_every
             self.rss.append((a.t_s, self._proc.memory_info().rss / 1e6))
 
     def arrays(self, stage: str) -> tuple[np.ndarray, np.ndarray]:
-        return np.asarray(self.t[stage]), np.asarray(self.a[stage]).reshape(-1, 18)
+        return read_angle_csv(self.csv[stage].path)
 
 
 def _statics(calibration: Path | None):
@@ -75,10 +77,10 @@ def _statics(calibration: Path | None):
 
 
 def _run(source, calibration: Path | None, opts: StreamingOptions, rss_every_s: float = 60.0):
-    col = _Collect(rss_every_s)
+    col = _Collect(Path(tempfile.mkdtemp(prefix="ks_bench")), rss_every_s)
     statics = _statics(calibration)
     est = StreamingEstimator(opts, statics, CalibrationState.CALIBRATED)
-    pipe = Pipeline(source, est, [CallbackListener(col)], health_every_s=5.0)
+    pipe = Pipeline(source, est, col.listeners(), health_every_s=5.0)
     st = pipe.run()
     return st, col, est
 
