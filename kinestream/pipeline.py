@@ -126,6 +126,7 @@ class Pipeline:
         self._stale_at: dict[float, tuple[str, ...]] = {}
         self._stale_order: collections.deque[float] = collections.deque()
         self._stale_since: dict[str, float] = {}
+        self._last_step_t = math.nan
 
     # ----------------------------------------------------------------------------- run
     def run(self) -> PipelineStats:
@@ -190,11 +191,11 @@ class Pipeline:
             fused = self.fusion.update(r)
             t1 = pc()
             st.stage_s["fusion"] += t1 - t0
+            self._note_stale(r.t_s, r.stale)  # also before fusion is up (an IMU missing from the start)
             if fused is None:
                 continue
             st.steps += 1
             self._arrivals.append((r.t_s, r.arrival_s))
-            self._note_stale(r.t_s, r.stale)
             if self._t0_data != self._t0_data:
                 self._t0_data = r.t_s
             st.data_s = r.t_s - self._t0_data
@@ -238,6 +239,7 @@ class Pipeline:
                 lst.on_calibration(doc)
 
     def _note_stale(self, t_s: float, stale: tuple[str, ...]) -> None:
+        self._last_step_t = t_s
         if stale:
             self._stale_at[t_s] = stale
             self._stale_order.append(t_s)
@@ -320,7 +322,7 @@ class Pipeline:
         out = {"connected": bool(d.get("connected", True)) and seg not in self._stale_since,
                "rate_hz": d.get("rate_hz"), "errors": errors}
         if seg in self._stale_since:
-            gone = self.stats.data_s + self._t0_data - self._stale_since[seg]
+            gone = self._last_step_t - self._stale_since[seg]
             out["message"] = (f"{seg}: no samples for {gone:.1f} s"
                               + (f" ({d['last_error']})" if d.get("last_error") else "")
                               + "; joints that depend on it are NaN")

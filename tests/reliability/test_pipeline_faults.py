@@ -234,3 +234,35 @@ def test_kinestream_run_on_live_ports_with_an_unplugged_imu(tmp_path):
     ok = np.isfinite(a[back][:, LEFT_ANKLE]).all(axis=1)
     longest = max((len(r) for r in "".join("1" if v else "0" for v in ok).split("0")), default=0)
     assert longest >= 200, longest
+
+
+@pytest.fixture(scope="module")
+def no_foot(tmp_path_factory):
+    """The same walk with foot_l absent from the start (its port never delivers anything)."""
+    from kinestream.sim import simulate, write_recording
+
+    tmp = tmp_path_factory.mktemp("nofoot")
+    rec = write_recording(simulate("treadmill", 12.0, seed=3), tmp / "sim")
+    faulty = cut_port(rec / "recording.kcap", tmp / "nofoot.kcap", "foot_l", -1.0, 1e9)
+    records, health = [], []
+    opts = StreamingOptions(selfcal_s=5.0, init_s=3.0, quality_every_s=3.0)
+    pipe = Pipeline(open_recording(faulty), StreamingEstimator(opts),
+                    [CallbackListener(records.append, health.append)], health_every_s=0.05)
+    return pipe.run(), records, health
+
+
+def test_imu_missing_from_the_start_is_reported_in_health(no_foot):
+    stats, _, health = no_foot
+    assert stats.samples > 6 * 12 * 200 * 0.95  # the six others were all read
+    foot = health[-1]["sensors"]["foot_l"]
+    assert foot["connected"] is False and foot["message"].startswith("foot_l: no samples for ")
+
+
+@pytest.mark.xfail(strict=True, reason="estimator: the orientation filters and the body model need all "
+                                       "seven IMUs before any angle is produced")
+def test_imu_missing_from_the_start_leaves_the_other_joints_flowing(no_foot):
+    _, records, _ = no_foot
+    refined = [r for r in records if r.stage == "refined"]
+    assert len(refined) > 1000
+    a = np.array([r.angles_deg for r in refined])
+    assert np.all(np.isnan(a[:, LEFT_ANKLE])) and np.isfinite(a[:, UNAFFECTED]).mean() > 0.95
