@@ -257,7 +257,8 @@ def _drift_correct(values: gtsam.Values, t_kf: np.ndarray, kf_count: int, static
 
 
 def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: StaticPriors | None,
-                 opts: SolveOptions, known: Statics | None = None) -> WindowResult:
+                 opts: SolveOptions, known: Statics | None = None,
+                 carry: Statics | None = None) -> WindowResult:
     """Initialise, build and solve one window; returns full-rate orientations and statics.
 
     Args:
@@ -265,6 +266,8 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
         R_fused: fused orientations per segment (N, 3, 3).
         priors: prior means/sigmas of the statics; None = self-calibration with data-driven priors.
         known: statics to initialise from (e.g. a calibration or the previous window).
+        carry: the previous window's statics: its gait hip axes start this window and hold it with
+            the calibrated axis sigma, so consecutive windows share one pelvis frame.
     """
     t0, c0 = time.perf_counter(), time.process_time()
     rate = 1.0 / float(np.median(np.diff(data.t_s)))
@@ -272,6 +275,9 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
     # hip axes are always identified from the window itself: the hip is not a hinge, and the axis a
     # multi-DOF calibration task finds is not the gait flexion axis (knee and ankle axes carry over)
     axes_known = None if known is None else {n: a for n, a in known.axes.items() if not n.startswith("hip")}
+    if carry is not None:
+        axes_known = dict(axes_known or {})
+        axes_known.update({n: a for n, a in carry.axes.items() if n.startswith("hip")})
     bi = init.initialise(data.t_s, data.acc, gyr_c, R_fused, rate,
                          None if known is None else known.vectors, axes_known)
     pelvis_up = frames.mean_up(data.acc["pelvis"]) if known is None else known.pelvis_up
@@ -296,7 +302,8 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
         for n in bi.axes:
             if n.startswith("hip"):
                 priors.axes[n] = bi.axes[n]
-                priors.axis_sigma[n] = opts.model.noise.axis_prior_sigma
+                priors.axis_sigma[n] = (opts.model.noise.axis_prior_sigma if carry is None
+                                        else opts.model.noise.axis_prior_sigma_calibrated)
     wg = build_window(data, bi.R, bi.vectors, bi.axes, priors, opts.model)
     err0 = wg.graph.error(wg.values)
     values, iters, err = _lm(wg.graph, wg.values, opts)
@@ -328,12 +335,20 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
                         converged)
 
 
-def angles_for_window(res: WindowResult, acc_pelvis: np.ndarray | None = None) -> np.ndarray:
-    """(N, 18) degrees for a solved window (foot frames from the window's mean ankle pose)."""
+def window_frames(res: WindowResult, foot: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """Anatomical M of all segments for a solved window; foot frames from the window's mean ankle
+    pose unless ``foot`` (segment -> M, e.g. from the first window) is given."""
     M = res.statics.frames()
     for s in ("r", "l"):
-        M[f"foot_{s}"] = frames.foot_frame(res.R[f"shank_{s}"], M[f"shank_{s}"], res.R[f"foot_{s}"])
-    return frames.joint_angles_deg(res.R, M)
+        f = f"foot_{s}"
+        M[f] = foot[f] if foot and f in foot else frames.foot_frame(res.R[f"shank_{s}"], M[f"shank_{s}"],
+                                                                     res.R[f])
+    return M
+
+
+def angles_for_window(res: WindowResult, foot: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """(N, 18) degrees for a solved window (see :func:`window_frames`)."""
+    return frames.joint_angles_deg(res.R, window_frames(res, foot))
 
 
 def window_slices(n: int, rate_hz: float, window_s: float) -> list[slice]:
@@ -365,11 +380,14 @@ def solve_arrays(t, acc, gyr, priors: StaticPriors | None, known: Statics | None
     R_f, bg = fuse(t, acc, gyr)
     rate = 1.0 / float(np.median(np.diff(t)))
     out = np.full((len(t), 18), np.nan)
-    results = []
+    results: list[WindowResult] = []
+    # frames per window (from that window's statics): measured on s01-treadmill, keeping the first
+    # window's frames for all windows raised the knee flexion error (1.20 -> 1.47 deg)
     slices = window_slices(len(t), rate, opts.window_s)
     for i, sl in enumerate(slices):
         data = window_data(t, acc, gyr, bg, sl)
-        res = solve_window(data, {s: R_f[s][sl] for s in SEGMENTS}, priors, opts, known)
+        carry = results[-1].statics if results else None
+        res = solve_window(data, {s: R_f[s][sl] for s in SEGMENTS}, priors, opts, known, carry)
         out[sl] = angles_for_window(res)
         results.append(res)
         if progress is not None:
