@@ -6,6 +6,14 @@ Pipeline for a recording: resample all IMUs onto the pelvis clock (:func:`common
 Levenberg–Marquardt with the paper's tolerances, apply the hip I/E drift heuristic (model.md §10.3),
 and compute the 18 angles at the full sample rate. Between keyframes the estimated orientation is the
 fused orientation carried by the keyframe correction (nav-side rotation, interpolated on SO(3)).
+
+Runtime and memory (measured on the shared reference recordings, 200 Hz, 5 Hz keyframes, one drift
+restart per window, a 2-core machine shared with other jobs): a 30 s gait window takes 17–21 s of
+CPU (10 LM iterations, ~150 keyframes × 7 IMUs, 3 merged Python factors + 7 ``ImuFactor`` per
+keyframe; the sparse elimination with the static variables in every separator dominates); the
+85 s calibration task (one window, 425 keyframes) 180 s of CPU. The process peaks at ~300 MB RSS
+(recording arrays, fused orientations and one window's graph); memory per window is bounded by the
+window length, not the recording length.
 """
 
 from __future__ import annotations

@@ -88,3 +88,23 @@ def test_calibration_file_errors(tmp_path):
     bad.write_text('{"format": "kinestream-calibration/1", "vectors_m": {}}')
     with pytest.raises(CalibrationError, match="vectors_m"):
         calibration.load_calibration(bad)
+
+
+def test_joint_excitation_tells_hinge_from_multi_dof_motion():
+    from scipy.spatial.transform import Rotation
+
+    t = np.arange(0, 10, 0.01)
+    R = {s: np.repeat(np.eye(3)[None], len(t), axis=0) for s in SEGMENTS}
+    gyr = {s: np.zeros((len(t), 3)) for s in SEGMENTS}
+    # right hip: 1-DOF swing about x; left hip: swing about x plus abduction about y
+    rate_r = np.column_stack([np.cos(t), 0 * t, 0 * t])
+    rate_l = np.column_stack([np.cos(t), 0.8 * np.sin(1.7 * t), 0 * t])
+    for side, rate in (("r", rate_r), ("l", rate_l)):
+        rv = np.cumsum(rate * 0.01, axis=0)
+        for seg in (f"thigh_{side}", f"shank_{side}", f"foot_{side}"):  # rigid leg: knee, ankle still
+            gyr[seg] = rate
+            R[seg] = Rotation.from_rotvec(rv).as_matrix()
+    exc = calibration.joint_excitation(R, gyr)
+    assert exc["hip_r"]["ratio"] < 0.05 and not exc["hip_r"]["well_excited"]
+    assert exc["hip_l"]["ratio"] > 0.5 and exc["hip_l"]["well_excited"]
+    assert exc["hip_r"]["moved"] and not exc["knee_r"]["moved"]
