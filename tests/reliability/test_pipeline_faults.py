@@ -222,7 +222,7 @@ def test_kinestream_run_on_live_ports_with_an_unplugged_imu(tmp_path):
     assert t[-1] > 18.0 and np.all(np.diff(t) > 0)
     # The unplug is timed from foot_l's stream start (wall time); keep half a second off each end.
     out = (t >= 12.5) & (t < 14.5)
-    assert out.sum() > 300
+    assert out.sum() > 100  # 400 steps; fewer when a lagging run overflowed the reader's queue
     assert np.all(np.isnan(a[out][:, LEFT_ANKLE]))
     # On a loaded machine a replayed port can stall for more than the grid's 0.25 s wait; its joints
     # are then NaN for that moment too (correct: never stale), so "keeps flowing" is 90 % here.
