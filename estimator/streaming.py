@@ -75,7 +75,7 @@ from kinestream.estimator.bodymodel import (
     used_axes,
 )
 from kinestream.estimator.noise import diag, iso, preintegration_params
-from kinestream.estimator.solve import Statics
+from kinestream.estimator.solve import PELVIS_LINE_TOL_DEG, Statics
 from kinestream.records import CalibrationState, JointAngles
 
 log = logging.getLogger(__name__)
@@ -495,8 +495,11 @@ class StreamingEstimator:
         self._live_every = max(1, int(round(rate / self.opts.live_rate_hz)))
         self.warmup_data_s = float(t[-1] - t[0])
         known = self.known
-        bi = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors,
-                             None if known is None else known.axes)
+        # as in the offline solve: hip axes come from the data (the axis a multi-DOF calibration task
+        # finds is not the gait flexion axis); knee and ankle axes carry over from the calibration
+        axes_known = None if known is None else {n: a for n, a in known.axes.items()
+                                                 if not n.startswith("hip")}
+        bi = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors, axes_known)
         pelvis_up = frames.mean_up(acc["pelvis"]) if known is None or known.pelvis_up is None else \
             np.asarray(known.pelvis_up, float)
         nz = self.opts.model.noise
@@ -541,10 +544,8 @@ class StreamingEstimator:
 
     def _update_M(self) -> None:
         st = self._statics
-        # self-calibrated from ordinary walking, the hip centres are not identifiable (paper §2), so
-        # the pelvis right axis comes from the shared hip flexion axis instead of the hip-centre line
         right = None
-        if self.known is None and "hip@pelvis" in st.axes:
+        if "hip@pelvis" in st.axes and self._pelvis_right_from_hip_axis(st):
             right = np.asarray(st.axes["hip@pelvis"], float)
             # its sign from the knee axes (which point right by the flexion cue) seen in the pelvis
             # frame at the newest orientation estimate: the hip axis' own sign is not reliable
@@ -556,6 +557,20 @@ class StreamingEstimator:
         M = frames.static_frames(st.vectors, st.axes, st.pelvis_up, pelvis_right=right)
         M.update(self._foot_M)
         self._M = np.stack([M[s] for s in SEGMENTS])
+
+    def _pelvis_right_from_hip_axis(self, st: Statics) -> bool:
+        """Whether the pelvis right axis must come from the shared hip flexion axis.
+
+        Self-calibrated from ordinary walking, the hip centres are not identifiable (paper §2); a
+        calibration whose pelvis IMU barely rotated says so (``pelvis_right`` set); otherwise the
+        hip-centre line is used unless it is far from the hip axis (the same rule as the offline solve).
+        """
+        if self.known is None or getattr(self.known, "pelvis_right", None) is not None:
+            return True
+        line = np.asarray(st.vectors["pelvis>hip_r"], float) - np.asarray(st.vectors["pelvis>hip_l"], float)
+        k = np.asarray(st.axes["hip@pelvis"], float)
+        cos = abs(float(line @ k)) / max(float(np.linalg.norm(line) * np.linalg.norm(k)), 1e-12)
+        return np.degrees(np.arccos(min(cos, 1.0))) > PELVIS_LINE_TOL_DEG
 
     # ----------------------------------------------------------------------------- streaming
     def _stream(self, step: GridStep) -> list[JointAngles]:
