@@ -570,7 +570,7 @@ class StreamingEstimator:
         line = np.asarray(st.vectors["pelvis>hip_r"], float) - np.asarray(st.vectors["pelvis>hip_l"], float)
         k = np.asarray(st.axes["hip@pelvis"], float)
         cos = abs(float(line @ k)) / max(float(np.linalg.norm(line) * np.linalg.norm(k)), 1e-12)
-        return np.degrees(np.arccos(min(cos, 1.0))) > PELVIS_LINE_TOL_DEG
+        return bool(np.degrees(np.arccos(min(cos, 1.0))) > PELVIS_LINE_TOL_DEG)
 
     # ----------------------------------------------------------------------------- streaming
     def _stream(self, step: GridStep) -> list[JointAngles]:
