@@ -64,6 +64,19 @@ class _Paced:
         self.src.close()
 
 
+def _configuration_doc(source: Path, cfg, calibration: Path | None, opts) -> dict:
+    """What the box runs with, answered under ``config`` by the Zenoh ``state/config`` query (the
+    publisher adds the box id and the Zenoh settings)."""
+    from dataclasses import asdict
+
+    return {
+        "source": str(source),
+        "ports": cfg.manifest_ports() if cfg is not None else None,
+        "calibration_file": None if calibration is None else str(calibration),
+        "streaming": asdict(opts),
+    }
+
+
 def run_command(
     source: Path = typer.Argument(..., help="Box configuration (.toml) or recording (.kcap, .h5, qmt .mat)."),
     calibration: Path | None = typer.Option(None, "--calibration", "-c",
@@ -136,6 +149,7 @@ def run_command(
         settings = settings.with_overrides(zenoh_listen or None, zenoh_connect or None)
         pub = BoxPublisher(settings, box_id)
         pub.open()
+        pub.set_configuration(_configuration_doc(source, cfg, calibration, opts))
         listeners.append(ZenohListener(pub))
     pipe = Pipeline(src, est, listeners, state_store=store, stop=stop)
 

@@ -149,6 +149,8 @@ def test_publishes_live_and_health_over_unix_socket(sim_treadmill, tmp_path):
             time.sleep(0.2)
         s1.undeclare()
         s2.undeclare()
+        config = [json.loads(r.ok.payload.to_bytes()) for r in session.get(keys.state("config"), timeout=3.0)
+                  if r.ok is not None]
     finally:
         p.send_signal(signal.SIGTERM)
         _, err = p.communicate(timeout=60)
@@ -162,3 +164,6 @@ def test_publishes_live_and_health_over_unix_socket(sim_treadmill, tmp_path):
     health = json.loads(got["health"][-1])
     assert health["calibration"] in ("none", "provisional", "calibrated")
     assert "smoother" in health["stages"]
+    assert config and config[0]["box"] == "boxtest"
+    run_cfg = config[0]["config"]
+    assert run_cfg["source"].endswith("recording.kcap") and run_cfg["streaming"]["lag_s"] > 0
