@@ -35,7 +35,6 @@ def test_self_calibrated_uses_hip_axis():
     assert StreamingEstimator()._pelvis_right_from_hip_axis(_statics(0.0)) is True
 
 
-@pytest.mark.slow
 def test_calibrated_run_gives_sane_hips(tmp_path):
     """The demo's path: calibrate on a simulated task, stream a walk with that file, score the hips."""
     res = CliRunner().invoke(app, ["demo", str(tmp_path), "--walk-s", "40"])
