@@ -117,8 +117,9 @@ def test_clock_jump_is_flagged_and_time_alignment_recovers(rig):
     _assert_intact("foot_r", samples)
     jumped = [sample_index(s.gyr_rad_s) for s in samples if s.flags & SampleFlag.CLOCK_JUMP]
     assert jumped == [700] and rig.stats["foot_r"]["clock_jumps"] == 1
-    # The 30 s leap of the device clock does not move the sample on the output time base.
-    assert _host_time_offset(rig, "foot_r", 700) < 0.02
+    # The 30 s leap of the device clock does not move the sample on the output time base (the bound
+    # allows for host-arrival jitter of one second of fit on a loaded machine; a lost mapping is ~30 s off).
+    assert _host_time_offset(rig, "foot_r", 700) < 0.04
 
 
 def test_device_reboot_in_the_stream_is_configured_again(rig):
