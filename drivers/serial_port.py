@@ -24,6 +24,7 @@ kernel, closes every port and joins the threads.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -223,10 +224,8 @@ class PortReader:
                 break
             ser.close()
         for fd in (self._wake_r, self._wake_w):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
 
     def __enter__(self) -> PortReader:
         return self.start()
@@ -280,10 +279,8 @@ class PortReader:
 
     # ------------------------------------------------------------------ internals
     def _wake(self) -> None:
-        try:
+        with contextlib.suppress(OSError):
             os.write(self._wake_w, b"\0")
-        except OSError:
-            pass
 
     def _update(self, port: _Port, **changes) -> None:
         with self._lock:
@@ -372,14 +369,10 @@ class PortReader:
     def _disconnect(self, sel: selectors.BaseSelector, port: _Port, reason: str) -> None:
         ser = port.ser
         if ser is not None:
-            try:
+            with contextlib.suppress(KeyError, ValueError):
                 sel.unregister(ser.fileno())
-            except (KeyError, ValueError):
-                pass
-            try:
+            with contextlib.suppress(OSError, serial.SerialException):
                 ser.close()
-            except (OSError, serial.SerialException):
-                pass
         port.ser = None
         st = port.status
         self._update(port, connected=False, since_utc=_utc_now(), since_ns=time.monotonic_ns(),
@@ -410,10 +403,8 @@ class PortReader:
             while not self._stop.is_set():
                 for key, _ in sel.select(timeout=0.5):
                     if key.data is None:
-                        try:
+                        with contextlib.suppress(BlockingIOError):
                             os.read(self._wake_r, 4096)
-                        except BlockingIOError:
-                            pass
                         continue
                     if key.data.ser is not None:
                         self._read_port(sel, key.data)
@@ -436,10 +427,8 @@ class PortReader:
         finally:
             for port in self._ports:
                 if port.ser is not None:
-                    try:
+                    with contextlib.suppress(OSError, serial.SerialException):
                         port.ser.close()
-                    except (OSError, serial.SerialException):
-                        pass
                     port.ser = None
                     self._update(port, connected=False, since_utc=_utc_now(), since_ns=time.monotonic_ns())
             sel.close()

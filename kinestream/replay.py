@@ -38,6 +38,7 @@ back-pressure where a real UART overruns, pitfall (c), so overruns are simulated
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import logging
 import os
@@ -344,11 +345,9 @@ class _PortPlayer:
         log.debug("%s: %s -> %s", self.name, self.link, self.slave_path)
 
     def unplug(self) -> None:
-        try:
+        with contextlib.suppress(OSError):
             if self.link.is_symlink() and os.readlink(self.link) == self.slave_path:
                 self.link.unlink()  # only our own link, never a file that was there before
-        except OSError:
-            pass
         if self.master is not None:
             os.close(self.master)
             self.master = None

@@ -8,6 +8,7 @@ and renamed over the old one: a power cut leaves either the old or the new docum
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -59,12 +60,10 @@ class StateStore:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
-        try:
+        with contextlib.suppress(OSError):  # make the rename durable where the file system allows it
             fd = os.open(self.folder, os.O_RDONLY)
             try:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-        except OSError:
-            pass
         self.saves += 1

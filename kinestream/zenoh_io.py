@@ -30,6 +30,7 @@ network thread (no extra Python thread to join at exit).
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import datetime as _dt
 import enum
@@ -670,10 +671,8 @@ class BoxPublisher:
             self._worker = None
         for entity in (self._token, self._queryable, *self._publishers.values()):
             if entity is not None:
-                try:
+                with contextlib.suppress(zenoh.ZError):
                     entity.undeclare()
-                except zenoh.ZError:
-                    pass
         self._token = self._queryable = None
         self._publishers.clear()
         if self._session is not None and self._own_session:
@@ -735,10 +734,8 @@ class BoxPublisher:
             log.warning(msg, *args)
 
     def _signal(self) -> None:
-        try:
+        with contextlib.suppress(RuntimeError):  # already released: the worker has a wake-up pending
             self._wake.release()
-        except RuntimeError:  # already released: the worker has a wake-up pending
-            pass
 
     def _put_slot(self, name: str, item: tuple[str, Any]) -> None:
         with self._slot_lock:
