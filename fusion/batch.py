@@ -1,12 +1,15 @@
-"""Batch runs of the orientation filter over arrays, and forward–backward smoothing for offline solves.
+"""Batch runs of the orientation filter over arrays, and fixed-interval smoothing for offline solves.
 
 ``run_batch(..., smooth=False)`` drives the same :meth:`OrientationFilter.step` as the streaming
-:meth:`OrientationFilter.update`, so both give identical numbers. ``smooth=True`` also runs the filter
-backwards in time (gyroscope negated, started from the forward pass's final state so both passes share
-the heading gauge) and fuses the two estimates per sample in the nav-frame error space with their
-covariances (two-filter combination). The heading of the result is continuous: near the start the
-forward pass (small heading covariance) dominates, near the end the backward pass, which starts from
-the forward end state.
+:meth:`OrientationFilter.update`, so both give identical numbers. ``smooth=True`` records every
+covariance step of that same forward pass (:class:`kinestream.fusion.ekf.StepRecord`) and runs a
+Rauch–Tung–Striebel pass backwards over them in the error space, then corrects every sample. The
+smoother reuses the forward pass's measurements and models. (A second filter run backwards from the
+end is no substitute: its gravity low-pass has to start in the middle of a motion, where a short mean
+of the nav-frame accelerations is far from gravity; on simulated walking that made a two-filter
+combination worse than the forward filter.) The result keeps the forward pass's heading gauge,
+differs from it only where later measurements say something about earlier states, and equals it at
+the last covariance step.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kinestream.fusion.ekf import OrientationFilter
+from kinestream.fusion.ekf import OrientationFilter, StepRecord
 from kinestream.fusion.params import FusionParams
 
 
@@ -45,18 +48,20 @@ class FusionResult:
 
 
 def _forward(flt: OrientationFilter, t, acc, gyr, flags) -> tuple[np.ndarray, ...]:
+    """Run ``flt`` over the arrays; returns per-sample q, bias, covariance, rest flag and accepted mask."""
     n = len(t)
     q = np.full((n, 4), np.nan)
     b = np.full((n, 3), np.nan)
     cov: list = [None] * n
     rest = np.zeros(n, dtype=bool)
+    ok = np.zeros(n, dtype=bool)
     nan_p = np.full((6, 6), np.nan)
     tl, al, gl = t.tolist(), acc.tolist(), gyr.tolist()
     fl = flags.tolist() if flags is not None else None
     step = flt.step
     for i in range(n):
         a, g = al[i], gl[i]
-        step(tl[i], a[0], a[1], a[2], g[0], g[1], g[2], fl[i] if fl is not None else 0)
+        ok[i] = step(tl[i], a[0], a[1], a[2], g[0], g[1], g[2], fl[i] if fl is not None else 0)
         if flt.initialized:
             q[i] = flt._q
             b[i] = flt._b
@@ -64,7 +69,7 @@ def _forward(flt: OrientationFilter, t, acc, gyr, flags) -> tuple[np.ndarray, ..
             rest[i] = flt.at_rest
         else:
             cov[i] = nan_p
-    return q, b, np.stack(cov) if n else np.zeros((0, 6, 6)), rest
+    return q, b, np.stack(cov) if n else np.zeros((0, 6, 6)), rest, ok
 
 
 def _check_inputs(t_s, acc_m_s2, gyr_rad_s, flags):
@@ -101,14 +106,72 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ])
 
 
-def _quat_log(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (N, 3) of unit quaternions (N, 4), taking the short way round."""
-    q = np.where(q[:, :1] < 0, -q, q)
-    vn = np.linalg.norm(q[:, 1:], axis=1)
-    ang = 2.0 * np.arctan2(vn, q[:, 0])
+def _rts(hist: list[StepRecord]) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch–Tung–Striebel pass over the recorded covariance steps of the forward filter.
+
+    In error coordinates the forward estimate after each step is zero (the correction has been
+    injected), and the prediction of the next step's error from it is zero too, so the smoothed error
+    relative to the corrected state of step j is ``d_j = C_j (d_{j+1} + x_{j+1})`` with the gain
+    ``C_j = P⁺_j F_{j+1}ᵀ (P⁻_{j+1})⁻¹``; ``x_{j+1}`` is the correction step j+1 injected, which turns an
+    error relative to step j+1's corrected state into one relative to its predicted state (first order
+    in the attitude). Returns the smoothed errors (M, 6) and covariances (M, 6, 6) per record.
+    """
+    m = len(hist)
+    d = np.zeros((m, 6))
+    Ps = np.empty((m, 6, 6))
+    Ps[-1] = hist[-1].P_post
+    for j in range(m - 2, -1, -1):
+        h, nx = hist[j], hist[j + 1]
+        PFt = h.P_post if nx.F is None else h.P_post @ nx.F.T
+        # C = P⁺ Fᵀ (P⁻)⁻¹, P⁻ symmetric: solve P⁻ Cᵀ = F P⁺
+        C = np.linalg.solve(nx.P_prior, PFt.T).T
+        d[j] = C @ (d[j + 1] + nx.x)
+        Pj = h.P_post + C @ (Ps[j + 1] - nx.P_prior) @ C.T
+        Ps[j] = 0.5 * (Pj + Pj.T)
+    return d, Ps
+
+
+def _smooth(t: np.ndarray, qf: np.ndarray, bf: np.ndarray, Pf: np.ndarray, ok: np.ndarray,
+            hist: list[StepRecord]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Apply the RTS corrections to every sample of the forward pass.
+
+    A sample between records j and j+1 carries the nominal state propagated from record j's corrected
+    state; its smoothed error is interpolated in time between ``d_j`` (at record j) and ``d_{j+1} + x_{j+1}``
+    (record j+1's error relative to its predicted state, the end of that same propagation). A sample
+    that is a record gets its own ``d_j``; rejected samples repeat the sample before them, as in the
+    forward pass.
+    """
+    d, Ps = _rts(hist)
+    n = len(t)
+    ks = np.array([h.k for h in hist])
+    ts = np.array([h.t_s for h in hist])
+    xs = np.array([h.x for h in hist])
+    # last record at or before each sample (records sharing a sample: the last of them wins)
+    j = np.searchsorted(ks, np.arange(n), side="right") - 1
+    have = (j >= 0) & ok & np.isfinite(qf[:, 0])
+    idx = np.flatnonzero(have)
+    ji = j[idx]
+    at_rec = ks[ji] == idx
+    nxt = np.minimum(ji + 1, len(hist) - 1)
+    span = ts[nxt] - ts[ji]
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.where(vn > 1e-12, ang / np.where(vn > 1e-12, vn, 1.0), 2.0)
-    return q[:, 1:] * s[:, None]
+        inside = (~at_rec) & (nxt > ji) & (span > 0)
+        w = np.where(inside, (t[idx] - ts[ji]) / np.where(span > 0, span, 1.0), 0.0)
+    w = np.clip(w, 0.0, 1.0)[:, None]
+    err = (1.0 - w) * d[ji] + w * (d[nxt] + xs[nxt])
+    q = qf.copy()
+    b = bf.copy()
+    P = Pf.copy()
+    qs = _quat_mul(_rotvec_to_quat(err[:, :3]), qf[idx])
+    q[idx] = qs / np.linalg.norm(qs, axis=1, keepdims=True)
+    b[idx] = bf[idx] + err[:, 3:]
+    P[idx] = Ps[ji]
+    # rejected samples after the first valid one repeat the previous sample's output
+    rej = np.flatnonzero(~ok & np.isfinite(qf[:, 0]))
+    for i in rej:
+        if i > 0:
+            q[i], b[i], P[i] = q[i - 1], b[i - 1], P[i - 1]
+    return q, b, P
 
 
 def run_batch(t_s, acc_m_s2, gyr_rad_s, params: FusionParams | None = None, smooth: bool = False,
@@ -120,7 +183,7 @@ def run_batch(t_s, acc_m_s2, gyr_rad_s, params: FusionParams | None = None, smoo
         acc_m_s2: specific force, sensor frame, (N, 3), m/s².
         gyr_rad_s: angular rate, sensor frame, (N, 3), rad/s.
         params: filter tuning; defaults when None.
-        smooth: False gives exactly the streaming result; True fuses a forward and a backward pass.
+        smooth: False gives exactly the streaming result; True returns the RTS-smoothed forward pass.
         flags: optional (N,) :class:`kinestream.records.SampleFlag` bits.
 
     Returns:
@@ -128,49 +191,10 @@ def run_batch(t_s, acc_m_s2, gyr_rad_s, params: FusionParams | None = None, smoo
     """
     t, acc, gyr, fl = _check_inputs(t_s, acc_m_s2, gyr_rad_s, flags)
     fwd = OrientationFilter(params)
-    qf, bf, Pf, rf = _forward(fwd, t, acc, gyr, fl)
-    if not smooth or not fwd.initialized or len(t) < 2:
+    if smooth:
+        fwd.history = []
+    qf, bf, Pf, rf, ok = _forward(fwd, t, acc, gyr, fl)
+    if not smooth or not fwd.history or len(fwd.history) < 2:
         return FusionResult(t, qf, bf, Pf, rf, fwd.rejected, fwd.gaps)
-
-    # backward pass: time reversed and gyroscope negated; the backward filter sees the bias as -b. With
-    # midpoint integration the interval [t_k, t_k+1] uses the same two samples in both directions;
-    # otherwise the gyroscope is shifted so that the rate applied over it is still the one at t_k+1.
-    p = fwd.params
-    if p.gyr_midpoint:
-        gyr_b = -gyr
-        fl_b = fl
-    else:
-        gyr_b = np.empty_like(gyr)
-        gyr_b[:-1] = -gyr[1:]
-        gyr_b[-1] = -gyr[-1]
-        fl_b = None
-        if fl is not None:
-            fl_b = fl.copy()
-            fl_b[:-1] |= fl[1:]
-    last = int(np.flatnonzero(~np.isnan(qf[:, 0]))[-1])
-    sign = np.diag([1.0, 1.0, 1.0, -1.0, -1.0, -1.0])
-    bwd = OrientationFilter(params)
-    bwd.set_state(-t[last], qf[last], -bf[last], sign @ Pf[last] @ sign)
-    qb, bb, Pb, rb = _forward(bwd, -t[::-1], acc[::-1], gyr_b[::-1], None if fl_b is None else fl_b[::-1])
-    qb, bb, Pb, rb = qb[::-1], -bb[::-1], (sign @ Pb @ sign)[::-1], rb[::-1]
-
-    ok_f = ~np.isnan(qf[:, 0])
-    ok_b = ~np.isnan(qb[:, 0])
-    both = ok_f & ok_b
-    q = np.where(ok_f[:, None], qf, qb)
-    b = np.where(ok_f[:, None], bf, bb)
-    P = np.where(ok_f[:, None, None], Pf, Pb)
-    if both.any():
-        i = np.flatnonzero(both)
-        dqi = _quat_mul(qb[i], qf[i] * np.array([1.0, -1.0, -1.0, -1.0]))  # R_b = Exp(d) R_f
-        d = np.concatenate([_quat_log(dqi), bb[i] - bf[i]], axis=1)
-        S = Pf[i] + Pb[i]
-        # K = Pf S^-1 (S and Pf symmetric): solve S K^T = Pf
-        K = np.transpose(np.linalg.solve(S, Pf[i]), (0, 2, 1))
-        x = np.einsum("nij,nj->ni", K, d)
-        qs = _quat_mul(_rotvec_to_quat(x[:, :3]), qf[i])
-        q[i] = qs / np.linalg.norm(qs, axis=1, keepdims=True)
-        b[i] = bf[i] + x[:, 3:]
-        Ps = Pf[i] - K @ Pf[i]
-        P[i] = 0.5 * (Ps + np.transpose(Ps, (0, 2, 1)))
-    return FusionResult(t, q, b, P, rf | rb, fwd.rejected, fwd.gaps)
+    q, b, P = _smooth(t, qf, bf, Pf, ok, fwd.history)
+    return FusionResult(t, q, b, P, rf, fwd.rejected, fwd.gaps)

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -57,6 +58,46 @@ _EYE3 = np.eye(3)
 _EYE6 = np.eye(6)
 _Q_ATT = np.diag([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
 _Q_BIAS = np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+
+
+_ZERO6 = np.zeros(6)
+
+
+@dataclass(frozen=True, slots=True)
+class StepRecord:
+    """One covariance step of :class:`OrientationFilter`, as recorded in ``history``.
+
+    Attributes:
+        k: index (0-based, counting every sample offered, rejected ones included) of the sample whose
+            state the step belongs to.
+        t_s: that sample's time, s.
+        F: error-state transition (6, 6) from the previous record to this one; None means identity
+            (initialisation, gap).
+        P_prior: error covariance after the prediction, before the measurements, (6, 6).
+        P_post: error covariance after the measurements, (6, 6).
+        x: error-state correction injected into the nominal state at this step, (6,): nav-frame
+            rotation vector (rad) and bias (rad/s). The nominal state after the step is the nominal
+            before it corrected by ``x``.
+    """
+
+    k: int
+    t_s: float
+    F: np.ndarray | None
+    P_prior: np.ndarray
+    P_post: np.ndarray
+    x: np.ndarray
+
+
+def _quat_rotvec(q: tuple[float, ...]) -> tuple[float, float, float]:
+    """Rotation vector (rad) of a unit quaternion (w, x, y, z), the short way round."""
+    w, x, y, z = q
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    vn = math.sqrt(x * x + y * y + z * z)
+    if vn < 1e-12:
+        return (2.0 * x, 2.0 * y, 2.0 * z)
+    s = 2.0 * math.atan2(vn, w) / vn
+    return (s * x, s * y, s * z)
 
 
 def _inv_small(S: np.ndarray) -> np.ndarray:
@@ -126,6 +167,9 @@ class OrientationFilter:
         kf: the filterpy ``KalmanFilter(dim_x=6, dim_z=2)`` holding the error state ``x`` (6, 1) and its
             covariance ``P`` (6, 6) of [attitude error (rad, nav frame), bias error (rad/s)], and the last
             ``F``, ``Q``, ``H``, ``R`` used.
+        history: None (default), or a list to which every covariance step appends a
+            :class:`StepRecord` (what the fixed-interval smoother in :func:`kinestream.fusion.batch.run_batch`
+            needs); recording does not change any result.
         rejected: number of samples rejected (invalid, saturated, non-finite, time not increasing).
         gaps: number of intervals longer than ``params.max_dt_s`` that were not integrated.
         at_rest: the rest detector's current decision.
@@ -140,6 +184,9 @@ class OrientationFilter:
         self.kf.inv = _inv_small
         self.rejected = 0
         self.gaps = 0
+        self.history: list[StepRecord] | None = None
+        self._calls = 0  # samples offered so far (index of the next one)
+        self._k = -1  # index of the last accepted sample
         self.reset()
 
     # ------------------------------------------------------------------ state access
@@ -178,6 +225,7 @@ class OrientationFilter:
         self._t = float(t_s)
         self.initialized = True
         self._R0 = quat_to_matrix(self._q)
+        self._record(None, self.kf.P, self.kf.P, None)
 
     @property
     def q_wxyz(self) -> np.ndarray:
@@ -227,6 +275,8 @@ class OrientationFilter:
         """Process one sample given as plain floats (SI units, sensor frame); the core of :meth:`update`
         and :func:`kinestream.fusion.batch.run_batch`. Returns False when the sample was rejected."""
         p = self.params
+        k = self._calls
+        self._calls = k + 1
         s = t + ax + ay + az + gx + gy + gz
         if (
             flags & _REJECT_FLAGS
@@ -237,6 +287,7 @@ class OrientationFilter:
             self.rejected += 1
             return False
         if not self.initialized:
+            self._k = k
             self._initialize(t, ax, ay, az)
             dt = 0.0
         else:
@@ -244,9 +295,8 @@ class OrientationFilter:
             if not dt > 0.0:
                 self.rejected += 1
                 return False
-            self._t = t
             if dt > p.max_dt_s:
-                self._gap(dt, ax, ay, az)
+                self._gap(t, k, dt, ax, ay, az)
             else:
                 bx, by, bz = self._b
                 gp = self._gprev
@@ -268,6 +318,8 @@ class OrientationFilter:
                         qw * dz + qx * dy - qy * dx + qz * c,
                     )
                 self._T += dt
+            self._t = t
+            self._k = k
         if p.gyr_midpoint:
             self._gprev = (gx, gy, gz)
 
@@ -346,8 +398,15 @@ class OrientationFilter:
         self.initialized = True
         self._R0 = quat_to_matrix(self._q)
         self._clear_period()
+        self._record(None, self.kf.P, self.kf.P, None)
 
-    def _gap(self, dt: float, ax: float, ay: float, az: float) -> None:
+    def _record(self, F: np.ndarray | None, P_prior: np.ndarray, P_post: np.ndarray,
+                x: np.ndarray | None) -> None:
+        if self.history is not None:
+            self.history.append(StepRecord(self._k, self._t, F, P_prior, P_post,
+                                           _ZERO6 if x is None else x.reshape(6).copy()))
+
+    def _gap(self, t: float, k: int, dt: float, ax: float, ay: float, az: float) -> None:
         """An interval too long to integrate: close the running period, inflate the attitude covariance
         and, when the inclination is lost, re-level from this accelerometer sample keeping the heading."""
         p = self.params
@@ -356,7 +415,7 @@ class OrientationFilter:
         if self._T > 0.0:
             self._covariance_step()
         var = min((p.gap_rate_std_rad_s * dt) ** 2, math.pi**2)
-        P = self.kf.P + np.diag([var, var, var, 0.0, 0.0, 0.0])
+        P = P_prior = self.kf.P + np.diag([var, var, var, 0.0, 0.0, 0.0])
         n = math.sqrt(ax * ax + ay * ay + az * az)
         if var > p.init_att_std_rad**2 and abs(n - p.gravity_m_s2) < p.acc_reject_m_s2:
             # re-level: smallest nav-frame rotation taking the measured up direction onto e_z
@@ -371,6 +430,13 @@ class OrientationFilter:
             P[:, 0:2] = 0.0
             P[0, 0] = P[1, 1] = p.init_att_std_rad**2
         self.kf.P = P
+        self._t = t
+        self._k = k
+        if self.history is not None:
+            x = None
+            if P is not P_prior:
+                x = np.array([*_quat_rotvec(corr), 0.0, 0.0, 0.0])
+            self._record(None, P_prior, P, x)
         self._rest_time = 0.0
         self._vlp_ready = False
         self._R0 = quat_to_matrix(self._q)
@@ -385,6 +451,7 @@ class OrientationFilter:
         F[0:3, 3:6] = (-0.5 * T) * (self._R0 + R1)
         sb = p.bias_walk_rest_rad_s2 if self.at_rest else p.bias_walk_rad_s2
         kf.predict(F=F, Q=_Q_ATT * (p.gyr_noise_rad_s**2 * T) + _Q_BIAS * (sb * sb * T))
+        P_prior = kf.P
         zg = None
         if self._n_acc > 0:
             acc = self._acc
@@ -417,6 +484,8 @@ class OrientationFilter:
             kf.R = _EYE2 * var
             kf.update(np.array([[zg[0]], [zg[1]]]))
         x = kf.x
+        if self.history is not None:
+            self._record(F, P_prior, kf.P, x)
         if x.any():
             dq = quat_from_rotvec(float(x[0, 0]), float(x[1, 0]), float(x[2, 0]))
             q = quat_mul(dq, self._q)

@@ -237,3 +237,53 @@ def test_oscillating_linear_acceleration_does_not_bias_inclination():
     # the start-up transient (bias unknown, no rest) stays bounded and dies out: no lasting bias
     assert err.max() < 12.0
     assert err[t > 30.0].max() < 0.5, err[t > 30.0].max()
+
+
+def _walk_like_case(seed: int = 4):
+    """2 s at rest, then 28 s of a foot-like motion to the end: 1.1 Hz swings of ±1 rad/s and a
+    horizontal velocity that sweeps 0 → 3 m/s and back every stride (so the mean linear acceleration
+    over a window that starts at an arbitrary phase is far from zero)."""
+    t = np.arange(int(30.0 * FS)) / FS
+    f = 1.1
+
+    def on(tt):
+        return 0.0 if tt < 2.0 else min((tt - 2.0) / 0.5, 1.0)
+
+    def w(tt):
+        s = on(tt)
+        ph = 2 * math.pi * f * tt
+        return s * np.array([0.4 * math.sin(ph + 0.5), 1.0 * math.sin(ph), 0.3 * math.cos(0.5 * ph)])
+
+    def a(tt):
+        s = on(tt)
+        ph = 2 * math.pi * f * tt
+        # velocity 1.5 (1 − cos ph) m/s along x: acceleration 1.5·2πf sin ph
+        return s * np.array([1.5 * 2 * math.pi * f * math.sin(ph), 0.0, 4.0 * math.sin(2 * ph)])
+
+    return t, *synth(t, w, Rotation.from_euler("xy", [8.0, -5.0], degrees=True),
+                     bias=np.radians([0.4, -0.3, 0.2]), acc_nav=a, gyr_noise=0.004, acc_noise=0.05,
+                     seed=seed, substeps=2)
+
+
+def test_smoother_is_not_worse_than_the_forward_filter_when_the_record_ends_in_motion():
+    t, acc, gyr, q_true = _walk_like_case()
+    fwd = run_batch(t, acc, gyr)
+    sm = run_batch(t, acc, gyr, smooth=True)
+    e_f, e_s = inclination_deg(fwd.q_wxyz, q_true), inclination_deg(sm.q_wxyz, q_true)
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    assert rms(e_s) <= rms(e_f), (rms(e_s), rms(e_f))
+    # also near the end, where a backward filter would have had to start in the middle of the motion
+    end = t > t[-1] - 5.0
+    assert rms(e_s[end]) <= 1.25 * rms(e_f[end]), (rms(e_s[end]), rms(e_f[end]))
+    # the last covariance step is the forward estimate itself
+    assert inclination_deg(sm.q_wxyz[-2:-1], fwd.q_wxyz[-2:-1])[0] < 0.05
+
+
+def test_smoother_corrections_are_continuous_across_covariance_steps():
+    t, acc, gyr, q_true = _walk_like_case(seed=7)
+    sm = run_batch(t, acc, gyr, smooth=True)
+    # no jump at the 50 Hz covariance steps beyond the motion between samples: the sample-to-sample
+    # change of the smoothed orientation matches the gyroscope's to within 0.02°
+    rel = (to_rotation(sm.q_wxyz[:-1]).inv() * to_rotation(sm.q_wxyz[1:])).as_rotvec()
+    gyr_step = 0.5 * (gyr[1:] + gyr[:-1]) / FS
+    assert math.degrees(np.linalg.norm(rel - gyr_step, axis=1).max()) < 0.02
