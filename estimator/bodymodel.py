@@ -99,7 +99,8 @@ def add_keyframe_factors(graph: gtsam.NonlinearFactorGraph, k: int, gyr_k: dict[
                          opts: ModelOptions) -> None:
     """Angular-velocity, joint-centre and hinge factors of keyframe ``k``.
 
-    ``gyr_k``: segment -> raw gyro sample at the keyframe (rad/s, IMU frame).
+    ``gyr_k``: segment -> raw gyro sample at the keyframe (rad/s, IMU frame). A segment missing from it
+    (an IMU without data at this keyframe) gets no factor, nor do the joints it belongs to.
     """
     nz = opts.noise
     n_w = iso(3, nz.angvel_sigma)
@@ -110,11 +111,14 @@ def add_keyframe_factors(graph: gtsam.NonlinearFactorGraph, k: int, gyr_k: dict[
         _add_keyframe_factors_merged(graph, k, gyr_k, opts)
         return
     for seg in SEGMENTS:
-        graph.add(angvel_factor(K.angvel(seg, k), K.bias(seg), gyr_k[seg], n_w))
+        if seg in gyr_k:
+            graph.add(angvel_factor(K.angvel(seg, k), K.bias(seg), gyr_k[seg], n_w))
     for side in ("r", "l"):
         for joint, (p, d) in JOINT_SEGMENTS.items():
             pseg = "pelvis" if p == "pelvis" else f"{p}_{side}"
             dseg = f"{d}_{side}"
+            if pseg not in gyr_k or dseg not in gyr_k:
+                continue
             vp, vd = K.joint_vectors(joint, side)
             graph.add(joint_centre_factor(K.pose(pseg, k), K.pose(dseg, k), K.vector(vp), K.vector(vd), n_j))
             if joint == "hip" and not opts.hip_hinge or joint == "ankle" and not opts.ankle_hinge:
@@ -124,12 +128,15 @@ def add_keyframe_factors(graph: gtsam.NonlinearFactorGraph, k: int, gyr_k: dict[
                                    K.axis(ap), K.axis(ad), n_h[joint]))
 
 
-def _joint_keys(k: int, opts: ModelOptions):
-    """(joint name, centre keys, hinge keys or None) of the six joints at keyframe k."""
+def _joint_keys(k: int, opts: ModelOptions, present):
+    """(joint name, centre keys, hinge keys or None) of the joints at keyframe k whose two segments
+    are both in ``present``."""
     for side in ("r", "l"):
         for joint, (p, d) in JOINT_SEGMENTS.items():
             pseg = "pelvis" if p == "pelvis" else f"{p}_{side}"
             dseg = f"{d}_{side}"
+            if pseg not in present or dseg not in present:
+                continue
             vp, vd = K.joint_vectors(joint, side)
             centre = (K.pose(pseg, k), K.pose(dseg, k), K.vector(vp), K.vector(vd))
             hinge = None
@@ -144,9 +151,11 @@ def _add_keyframe_factors_merged(graph: gtsam.NonlinearFactorGraph, k: int, gyr_
                                  opts: ModelOptions) -> None:
     nz = opts.noise
     sig = {"knee": nz.hinge_sigma_knee, "hip": nz.hinge_sigma_hip, "ankle": nz.hinge_sigma_ankle}
-    graph.add(angvels_factor([(K.angvel(s, k), K.bias(s), gyr_k[s]) for s in SEGMENTS], nz.angvel_sigma))
-    joints = list(_joint_keys(k, opts))
-    graph.add(joint_centres_factor([c for _, c, _ in joints], nz.joint_centre_sigma))
+    graph.add(angvels_factor([(K.angvel(s, k), K.bias(s), gyr_k[s]) for s in SEGMENTS if s in gyr_k],
+                             nz.angvel_sigma))
+    joints = list(_joint_keys(k, opts, gyr_k))
+    if joints:
+        graph.add(joint_centres_factor([c for _, c, _ in joints], nz.joint_centre_sigma))
     hinges = [(h, sig[j]) for j, _, h in joints if h is not None]
     if hinges:
         graph.add(hinges_factor([h for h, _ in hinges], [s for _, s in hinges]))

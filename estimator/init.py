@@ -165,7 +165,8 @@ def _mean_nav(R: np.ndarray, v: np.ndarray) -> np.ndarray:
 def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.ndarray],
                R_fused: dict[str, np.ndarray], rate_hz: float,
                vectors_known: dict[str, np.ndarray] | None = None,
-               axes_known: dict[str, np.ndarray] | None = None) -> BodyInit:
+               axes_known: dict[str, np.ndarray] | None = None,
+               absent: frozenset[str] = frozenset()) -> BodyInit:
     """Heading-align all IMUs and identify vectors and axes (steps 1–3 of the module docstring).
 
     Args:
@@ -175,6 +176,9 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
         rate_hz: sample rate of the grid, Hz.
         vectors_known, axes_known: calibrated values; when given they replace the identified ones
             (the heading alignment still runs).
+        absent: segments without data (their arrays are ignored). The joints they belong to are
+            not identified; their vectors and axes get the placeholders of :func:`fill_unidentified`
+            and the absent IMUs keep their fused orientations (no heading alignment).
     """
     step = max(1, int(round(rate_hz / INIT_RATE_HZ)))
     R = {seg: np.array(R_fused[seg]) for seg in R_fused}
@@ -185,6 +189,8 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
                  ("knee", f"thigh_{side}>knee_{side}", f"shank_{side}>knee_{side}"),
                  ("ankle", f"shank_{side}>ankle_{side}", f"foot_{side}>ankle_{side}"))
         for (joint, vp, vd), p_seg, d_seg in zip(names, chain[:-1], chain[1:], strict=True):
+            if p_seg in absent or d_seg in absent:
+                continue
             sp = _signals(t_s, R[p_seg], acc[p_seg], gyr[p_seg], rate_hz, step)
             sd = _signals(t_s, R[d_seg], acc[d_seg], gyr[d_seg], rate_hz, step)
             kn = None
@@ -202,10 +208,91 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
                       ji.axis_ratio)
     if vectors_known:
         out.vectors.update({k: np.asarray(v, float) for k, v in vectors_known.items()})
+    _default_far_centres(out)
     _set_axes(out, step)
+    fill_unidentified(out)
     if axes_known:
         out.axes.update({k: np.asarray(v, float) / np.linalg.norm(v) for k, v in axes_known.items()})
     return out
+
+
+def _default_far_centres(out: BodyInit) -> None:
+    """A thigh or shank whose distal neighbour is absent: place its unidentified distal centre.
+
+    The identified centre ``c`` (IMU frame, m) and the segment's hinge axis ``k`` are known; the other
+    centre is put one mean segment length ``L`` from ``c`` along the direction from ``c`` to the IMU
+    perpendicular to ``k`` (the sensor sits on the segment between its joints):
+    ``c_far = c − L · unit(c − (c·k)k)``. The segment's long axis, and with it the angles of its
+    identified joint, then carry an offset of the order of the sensor's distance from the bone over
+    its distance from the joint (the angles stay, flagged as not fully observable by the caller).
+    """
+    from kinestream.estimator.noise import NoiseParams
+
+    nz = NoiseParams()
+    for side in ("r", "l"):
+        for seg, near, far, joint, L in (("thigh", "hip", "knee", "hip", nz.femur_length),
+                                         ("shank", "knee", "ankle", "knee", nz.tibia_length)):
+            s_near, s_far = f"{seg}_{side}>{near}_{side}", f"{seg}_{side}>{far}_{side}"
+            ji = out.joints.get(f"{joint}_{side}")
+            if s_far in out.vectors or ji is None or ji.axis_dist is None:
+                continue
+            other = "l" if side == "r" else "r"
+            if f"{far}_{other}" in out.joints:  # the other leg's same segment: its identified length
+                L = float(np.linalg.norm(out.vectors[f"{seg}_{other}>{near}_{other}"]
+                                         - out.vectors[f"{seg}_{other}>{far}_{other}"]))
+            c = out.vectors[s_near]
+            k = ji.axis_dist / np.linalg.norm(ji.axis_dist)
+            perp = c - (c @ k) * k
+            n = float(np.linalg.norm(perp))
+            u = perp / n if n > 1e-6 else _any_perpendicular(k)
+            out.vectors[s_far] = c - L * u
+
+
+def _any_perpendicular(k: np.ndarray) -> np.ndarray:
+    e = np.eye(3)[int(np.argmin(np.abs(k)))]
+    v = np.cross(k, e)
+    return v / np.linalg.norm(v)
+
+
+def fill_unidentified(out: BodyInit) -> None:
+    """Valid placeholders for every vector and axis not identified (joints of absent IMUs).
+
+    They only keep the graph well posed (segment lengths at their means, axes perpendicular to the
+    long axes, hip centres one hip width apart along the pelvis hip axis); the angles of the joints
+    they describe are not published.
+    """
+    from kinestream.estimator import keys as K
+    from kinestream.estimator.noise import NoiseParams
+
+    nz = NoiseParams()
+    vec, axes = out.vectors, out.axes
+    z, x = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    for side in ("r", "l"):
+        for seg, near, far, L in (("thigh", "hip", "knee", nz.femur_length),
+                                  ("shank", "knee", "ankle", nz.tibia_length)):
+            a, b = f"{seg}_{side}>{near}_{side}", f"{seg}_{side}>{far}_{side}"
+            if a not in vec and b not in vec:
+                vec[a], vec[b] = 0.5 * L * z, -0.5 * L * z
+            elif a not in vec:
+                vec[a] = vec[b] + L * z
+            elif b not in vec:
+                vec[b] = vec[a] - L * z
+    if "hip@pelvis" not in axes:
+        axes["hip@pelvis"] = x
+    for side, sgn in (("r", 1.0), ("l", -1.0)):
+        name, other = f"pelvis>hip_{side}", f"pelvis>hip_{'l' if side == 'r' else 'r'}"
+        if name not in vec:
+            vec[name] = (vec[other] + sgn * nz.hip_width * axes["hip@pelvis"] if other in vec
+                         else sgn * 0.5 * nz.hip_width * axes["hip@pelvis"])
+    for name in K.VECTORS:
+        vec.setdefault(name, 0.05 * z)
+    for name, (seg, _) in K.AXES.items():
+        if name in axes:
+            continue
+        # a flexion axis of the same segment where one is known (knee, hip and ankle axes are near
+        # parallel); otherwise perpendicular to the placeholder long axis
+        same = [axes[n] for n, (s2, _) in K.AXES.items() if s2 == seg and n in axes]
+        axes[name] = same[0] if same else x
 
 
 def _set_axes(out: BodyInit, step: int) -> None:
@@ -215,12 +302,15 @@ def _set_axes(out: BodyInit, step: int) -> None:
     knee axis, where possible inside one IMU frame (no heading needed): the thigh's hip axis agrees
     with the thigh's knee axis, the shank's ankle axis with the shank's knee axis; the pelvis hip
     axis agrees in nav with both thighs' knee axes, the foot ankle axis with the shank ankle axis.
+    A leg whose knee was not identified (thigh or shank absent) gets no axes here.
     """
     R, vec = out.R, out.vectors
     right_nav = []
     for side in ("r", "l"):
         th, sh, ft = f"thigh_{side}", f"shank_{side}", f"foot_{side}"
-        knee = out.joints[f"knee_{side}"]
+        knee = out.joints.get(f"knee_{side}")
+        if knee is None:
+            continue
         z_t = np.einsum("nij,j->ni", R[th][::step], vec[f"{th}>hip_{side}"] - vec[f"{th}>knee_{side}"])
         z_s = np.einsum("nij,j->ni", R[sh][::step], vec[f"{sh}>knee_{side}"] - vec[f"{sh}>ankle_{side}"])
         k_nav = np.einsum("nij,j->ni", R[th][::step], knee.axis_prox)
@@ -232,7 +322,10 @@ def _set_axes(out: BodyInit, step: int) -> None:
         right_nav.append(_mean_nav(R[th][::step], k_t))
         hip = out.joints[f"hip_{side}"]
         out.axes[f"hip_{side}@{th}"] = hip.axis_dist if hip.axis_dist @ k_t > 0 else -hip.axis_dist
-        ank = out.joints[f"ankle_{side}"]
+        ank = out.joints.get(f"ankle_{side}")
+        if ank is None:
+            out.axes[f"ankle_{side}@{sh}"] = k_s  # foot absent: the ankle flexion axis ≈ the knee's
+            continue
         k_as = ank.axis_prox if ank.axis_prox @ k_s > 0 else -ank.axis_prox
         out.axes[f"ankle_{side}@{sh}"] = k_as
         k_af = ank.axis_dist
@@ -240,8 +333,10 @@ def _set_axes(out: BodyInit, step: int) -> None:
             k_af = -k_af
         out.axes[f"ankle_{side}@{ft}"] = k_af
         log.debug("knee_%s sign cue %.3f", side, flex_cue)
-    right = right_nav[0] + right_nav[1]
-    axes_p = [out.joints[f"hip_{s}"].axis_prox for s in ("r", "l")]
+    if not right_nav:
+        return
+    right = sum(right_nav)
+    axes_p = [out.joints[f"hip_{s}"].axis_prox for s in ("r", "l") if f"hip_{s}" in out.joints]
     axes_p = [a if _mean_nav(R["pelvis"][::step], a) @ right > 0 else -a for a in axes_p]
-    k = axes_p[0] + axes_p[1]
+    k = sum(axes_p)
     out.axes["hip@pelvis"] = k / np.linalg.norm(k)

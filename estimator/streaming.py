@@ -120,6 +120,10 @@ class StreamingOptions:
         velocity_prior_sigma: re-anchor prior on IMU velocities, m/s.
         velocity_gauge_sigma: per-keyframe zero-mean prior on the pelvis velocity, m/s (weak; keeps
             the common-velocity gauge conditioned over a long run).
+        entry_tilt_sigma / entry_heading_sigma (rad), entry_position_sigma (m),
+        entry_velocity_sigma (m/s): priors on a segment at the keyframe its data return (or first
+            arrive), around the initial guess; the joint factors and the following preintegration
+            factors then place it.
         model: graph structure and noise (shared with the offline solve).
     """
 
@@ -149,6 +153,10 @@ class StreamingOptions:
     pose_prior_position_sigma: float = 0.02
     velocity_prior_sigma: float = 0.3
     velocity_gauge_sigma: float = 2.0
+    entry_tilt_sigma: float = 0.1
+    entry_heading_sigma: float = 0.5
+    entry_position_sigma: float = 0.1
+    entry_velocity_sigma: float = 1.0
     model: ModelOptions = field(default_factory=ModelOptions)
 
 
@@ -163,6 +171,8 @@ class GridStep:
         R_fused: (7, 3, 3) streaming fusion orientation IMU→nav (heading arbitrary per IMU).
         gyr_bias: (7, 3) fusion gyro bias, rad/s.
         arrival_s: monotonic time the step became available (for latency figures), s.
+        missing: segments without a measurement at this step (silent, or absent from the start):
+            their rows are placeholders, never used; the joints they belong to are NaN.
     """
 
     t_s: float
@@ -171,6 +181,7 @@ class GridStep:
     R_fused: np.ndarray
     gyr_bias: np.ndarray
     arrival_s: float = math.nan
+    missing: tuple[str, ...] = ()
 
 
 # ------------------------------------------------------------------------------------ angle helpers
@@ -190,6 +201,17 @@ _SIGNS = _probe_signs()
 _HIP_SIGN = {j.side: float(_SIGNS[i][2]) for i, j in enumerate(JOINTS) if j.name == "hip"}
 _PROX = np.array([_SEG_INDEX[j.proximal] for j in JOINTS])
 _DIST = np.array([_SEG_INDEX[j.distal] for j in JOINTS])
+#: Per segment, the angle columns of the joints it belongs to.
+_COLUMNS_OF = {seg: np.array([c for j, joint in enumerate(JOINTS) if seg in (joint.proximal, joint.distal)
+                              for c in range(joint_slice(joint).start, joint_slice(joint).stop)])
+               for seg in SEGMENTS}
+#: Per segment, its parent in the chain and the axes of the joint between them (parent's, own).
+_PARENT = {f"{seg}_{s}": (par, (f"{j}@{par}" if par == "pelvis" else f"{j}_{s}@{par}"), f"{j}_{s}@{seg}_{s}")
+           for s in ("r", "l")
+           for seg, par, j in (("thigh", "pelvis", "hip"), ("shank", f"thigh_{s}", "knee"),
+                               ("foot", f"shank_{s}", "ankle"))}
+#: Fraction of the warm-up a segment may miss and still be identified (its gaps are bridged).
+_WARMUP_MISSING_MAX = 0.1
 
 
 def angles_deg(R_seg: np.ndarray, M: np.ndarray) -> np.ndarray:
@@ -337,6 +359,7 @@ class _Keyframe:
     R_fused: np.ndarray  # (7, 3, 3)
     D: np.ndarray | None = None  # (7, 3, 3) latest correction estimate
     stamp: float = math.nan  # smoother timestamp of its keys (start of its marginalisation block)
+    present: frozenset[str] = frozenset(SEGMENTS)  # segments with variables at this keyframe
 
 
 class StreamingEstimator:
@@ -396,6 +419,10 @@ class StreamingEstimator:
         self.rate_hz = math.nan
         self._spk = 20
         self._live_every = 2
+        self._absent_at_start: frozenset[str] = frozenset()
+        self._nan_cols = np.zeros(18, dtype=bool)
+        self._doubtful_cols = np.zeros(18, dtype=bool)
+        self._last_present: frozenset[str] = frozenset(SEGMENTS)
 
     # ----------------------------------------------------------------------------- public
     @property
@@ -422,8 +449,9 @@ class StreamingEstimator:
         """Consume one grid step; returns the live and refined angles that became ready."""
         if self._smoother is None:
             self._warm.append(step)
-            moving = bool(np.max(np.linalg.norm(step.gyr[1:] - step.gyr_bias[1:], axis=1))
-                          > self.opts.motion_rate_rad_s)
+            rates = [float(np.linalg.norm(step.gyr[i] - step.gyr_bias[i])) for i in range(1, _NSEG)
+                     if SEGMENTS[i] not in step.missing]
+            moving = bool(rates) and max(rates) > self.opts.motion_rate_rad_s
             self._warm_moving.append(moving)
             self._moving_n += moving
             o = self.opts
@@ -483,10 +511,20 @@ class StreamingEstimator:
         warm = self._warm
         self._warm = []
         t = np.array([s.t_s for s in warm])
-        acc = {seg: np.stack([s.acc[i] for s in warm]) for i, seg in enumerate(SEGMENTS)}
-        gyr = {seg: np.stack([s.gyr[i] for s in warm]) for i, seg in enumerate(SEGMENTS)}
+        have = {seg: np.array([seg not in s.missing for s in warm]) for seg in SEGMENTS}
+        absent = frozenset(seg for seg in SEGMENTS if have[seg].mean() < 1.0 - _WARMUP_MISSING_MAX)
+        self._absent_at_start = absent
+        if absent:
+            log.warning("no data from %s during the warm-up: the joints they belong to are NaN%s",
+                        ", ".join(sorted(absent)), "" if self.known is not None else
+                        " and stay so in this run (not calibrated: restart once the IMUs are worn)")
+        acc = {seg: _bridge(t, np.stack([s.acc[i] for s in warm]), have[seg])
+               for i, seg in enumerate(SEGMENTS)}
+        gyr = {seg: _bridge(t, np.stack([s.gyr[i] for s in warm]), have[seg])
+               for i, seg in enumerate(SEGMENTS)}
         Rf = {seg: np.stack([s.R_fused[i] for s in warm]) for i, seg in enumerate(SEGMENTS)}
-        bias = {seg: np.median(np.stack([s.gyr_bias[i] for s in warm]), axis=0)
+        b_all = np.stack([s.gyr_bias for s in warm])  # (N, 7, 3)
+        bias = {seg: np.zeros(3) if seg in absent else np.median(b_all[have[seg], i], axis=0)
                 for i, seg in enumerate(SEGMENTS)}
         gyr_c = {seg: gyr[seg] - bias[seg] for seg in SEGMENTS}
         rate = 1.0 / float(np.median(np.diff(t)))
@@ -499,7 +537,9 @@ class StreamingEstimator:
         # finds is not the gait flexion axis); knee and ankle axes carry over from the calibration
         axes_known = None if known is None else {n: a for n, a in known.axes.items()
                                                  if not n.startswith("hip")}
-        bi = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors, axes_known)
+        bi = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors, axes_known,
+                             absent=absent)
+        self._set_unpublished(absent)
         pelvis_up = frames.mean_up(acc["pelvis"]) if known is None or known.pelvis_up is None else \
             np.asarray(known.pelvis_up, float)
         nz = self.opts.model.noise
@@ -542,6 +582,44 @@ class StreamingEstimator:
         self._warm_D = {}
         return out
 
+    def _set_unpublished(self, absent: frozenset[str]) -> None:
+        """Columns never published, and columns flagged not observable, for IMUs absent at warm-up.
+
+        With known statics only the joints of the absent IMUs are lost (NaN through ``missing``). A
+        self-calibration cannot place the joint centres next to an absent IMU: a thigh or shank
+        absent leaves its leg's anatomical frames undetermined (all three joints of that side NaN;
+        with a thigh absent the pelvis axis comes from one hip, so the other hip is flagged); a
+        foot absent leaves the tibia's long axis from a placeholder ankle centre
+        (:func:`~kinestream.estimator.init.initialise`), so that side's knee angles flow but are
+        flagged not observable (a constant offset is possible).
+        """
+        self._nan_cols = np.zeros(18, dtype=bool)
+        self._doubtful_cols = np.zeros(18, dtype=bool)
+        if self.known is not None:
+            return
+        for seg in absent:
+            if seg.startswith(("thigh_", "shank_")):
+                for joint in JOINTS:
+                    if joint.side == seg[-1]:
+                        self._nan_cols[joint_slice(joint)] = True
+                    elif joint.name == "hip" and seg.startswith("thigh_"):
+                        self._doubtful_cols[joint_slice(joint)] = True  # shared pelvis axis from one hip
+            elif seg.startswith("foot_"):
+                knee = next(joint for joint in JOINTS if joint.name == "knee" and joint.side == seg[-1])
+                self._doubtful_cols[joint_slice(knee)] = True
+
+    def _publishable(self, t_s: float, angles: np.ndarray, std: np.ndarray, missing: tuple[str, ...],
+                     stage: str) -> JointAngles:
+        """A JointAngles record with the columns of missing / uncalibrated IMUs set to NaN."""
+        nan = self._nan_cols.copy()
+        for seg in missing:
+            nan[_COLUMNS_OF[seg]] = True
+        if nan.any():
+            angles = np.where(nan, np.nan, angles)
+            std = np.where(nan, np.nan, std)
+        obs = self._observable & ~self._doubtful_cols & ~nan
+        return JointAngles(t_s, angles, std, obs, stage, self.state)
+
     def _update_M(self) -> None:
         st = self._statics
         right = None
@@ -551,7 +629,8 @@ class StreamingEstimator:
             # frame at the newest orientation estimate: the hip axis' own sign is not reliable
             R = self._R_last
             if R is not None:
-                cue = sum(R[0].T @ R[_SEG_INDEX[f"thigh_{s}"]] @ st.axes[f"knee_{s}@thigh_{s}"] for s in "rl")
+                cue = sum(R[0].T @ R[_SEG_INDEX[f"thigh_{s}"]] @ st.axes[f"knee_{s}@thigh_{s}"] for s in "rl"
+                          if f"thigh_{s}" not in self._absent_at_start)
                 if float(cue @ right) < 0:
                     right = -right
         M = frames.static_frames(st.vectors, st.axes, st.pelvis_up, pelvis_right=right)
@@ -584,13 +663,14 @@ class StreamingEstimator:
             self._push_relw(step)
             R = self._D_live @ step.R_fused
             a = angles_deg(R[None], self._M)[0]
-            out.append(JointAngles(step.t_s, a, self._std_deg.copy(), self._observable.copy(), "live",
-                                   self.state))
+            out.append(self._publishable(step.t_s, a, self._std_deg.copy(), step.missing, "live"))
         return out
 
     def _push_relw(self, step: GridStep) -> None:
         """Relative angular velocity of each joint (distal IMU frame), for the observability test."""
         w = step.gyr - step.gyr_bias
+        if step.missing:
+            w = np.where(np.isfinite(w), w, 0.0)  # placeholders: those joints are NaN anyway
         R = step.R_fused
         rel = np.empty((len(JOINTS), 3))
         for j in range(len(JOINTS)):
@@ -649,7 +729,12 @@ class StreamingEstimator:
         D = self._warm_D.get(id(step)) if self._warm_D else None
         if D is None:
             D = self._kfs[-1].D if self._kfs else self._D_init
+        present = frozenset(seg for seg in SEGMENTS if seg not in step.missing)
+        kf.present = present
+        entering = present - self._last_present
         R0 = np.stack([_project_so3(D[i] @ step.R_fused[i]) for i in range(_NSEG)])
+        for seg in entering:
+            self._align_heading(R0, seg, present)
         vecs = self._statics.vectors
         pos = chain_positions({s: R0[i][None] for i, s in enumerate(SEGMENTS)}, vecs)
         prev = self._kfs[-1] if self._kfs else None
@@ -660,15 +745,25 @@ class StreamingEstimator:
             shift = np.zeros(3)
             v_prev = np.zeros((_NSEG, 3))
         for i, seg in enumerate(SEGMENTS):
+            if seg not in present:
+                continue
             values.insert(K.pose(seg, k), gtsam.Pose3(gtsam.Rot3(R0[i]), pos[seg][0] + shift))
-            values.insert(K.vel(seg, k), np.asarray(v_prev[i], float))
+            values.insert(K.vel(seg, k), np.asarray(v_prev[i] if seg not in entering else v_prev[0], float))
             values.insert(K.angvel(seg, k), step.gyr[i] - self._bias[i])
             for key in (K.pose(seg, k), K.vel(seg, k), K.angvel(seg, k)):
                 ts.insert((key, kf.stamp))
-        add_keyframe_factors(graph, k, {s: step.gyr[i] for i, s in enumerate(SEGMENTS)}, self.opts.model)
+        add_keyframe_factors(graph, k, {s: step.gyr[i] for i, s in enumerate(SEGMENTS) if s in present},
+                             self.opts.model)
+        # a segment whose parent has no data floats (only its relative angles matter): weak priors on
+        # its velocity, heading and position keep its gauge conditioned, as the pelvis' is
+        floating = [seg for seg in present - {"pelvis"} if _PARENT[seg][0] not in present]
+        for seg in floating:
+            graph.add(gtsam.PriorFactorVector(K.vel(seg, k), np.zeros(3),
+                                              iso(3, self.opts.velocity_gauge_sigma)))
+        self._pose_priors(graph, values, k, floating, tilt=1.0, heading=0.5, position=1.0)
         if self.opts.hip_drift:
             for side, sign in _HIP_SIGN.items():
-                if self.drift.drifting[side]:
+                if self.drift.drifting[side] and f"thigh_{side}" in present:
                     th = _SEG_INDEX[f"thigh_{side}"]
                     graph.add(hip_rotation_factor(
                         K.pose("pelvis", k), K.pose(f"thigh_{side}", k), self._M[0], self._M[th], sign,
@@ -680,9 +775,11 @@ class StreamingEstimator:
         graph.add(gtsam.PriorFactorVector(K.vel("pelvis", k), np.zeros(3),
                                           iso(3, self.opts.velocity_gauge_sigma)))
         if first:
-            self._add_anchor(graph, values, k, v_prev)
+            self._add_anchor(graph, values, k, v_prev, present, entering)
         else:
             self._add_imu_factors(graph, prev, idx, k)
+            self._entry_priors(graph, values, k, entering, present)
+        self._last_present = present
         for key in self._static_keys():
             ts.insert((key, step.t_s))
         # keyframes about to leave the window: read their final estimate and refine their steps
@@ -723,19 +820,54 @@ class StreamingEstimator:
         return out
 
     def _add_imu_factors(self, graph, prev: _Keyframe, idx: int, k: int) -> None:
+        """Preintegration factors from ``prev`` to keyframe ``k``, for the IMUs with data throughout."""
         steps = [s for s in self._steps]  # includes prev keyframe step .. current step
         i0 = len(steps) - 1 - (idx - prev.step_index)
         seg_steps = steps[i0:]
         tt = np.array([s.t_s for s in seg_steps])
         dts = np.diff(tt)
+        gaps = {seg for s in seg_steps for seg in s.missing}
         for i, seg in enumerate(SEGMENTS):
+            if seg in gaps or seg not in prev.present:
+                continue
             b = gtsam.imuBias.ConstantBias(self._acc_bias[i], self._bias[i])
             pim = gtsam.PreintegratedImuMeasurements(self._pparams, b)
             for s, dt in zip(seg_steps[:-1], dts, strict=True):
                 pim.integrateMeasurement(s.acc[i], s.gyr[i], float(dt))
             add_imu_factor(graph, seg, prev.k, pim)
 
-    def _add_anchor(self, graph, values, k, v0) -> None:
+    def _align_heading(self, R0: np.ndarray, seg: str, present: frozenset[str]) -> None:
+        """Initial guess of a segment whose data return: turn it about nav z so that its hinge axis
+        agrees with its parent's in the horizontal plane (its fused heading did not follow the
+        segment while it was silent)."""
+        if seg == "pelvis" or _PARENT[seg][0] not in present:
+            return
+        parent, a_par, a_own = _PARENT[seg]
+        axes = self._statics.axes
+        if a_par not in axes or a_own not in axes:
+            return
+        u = R0[_SEG_INDEX[parent]] @ np.asarray(axes[a_par], float)
+        v = R0[_SEG_INDEX[seg]] @ np.asarray(axes[a_own], float)
+        if math.hypot(u[0], u[1]) < 0.3 or math.hypot(v[0], v[1]) < 0.3:
+            return  # axis near vertical: its heading says nothing
+        psi = math.atan2(v[0] * u[1] - v[1] * u[0], v[0] * u[0] + v[1] * u[1])
+        c, sn = math.cos(psi), math.sin(psi)
+        R0[_SEG_INDEX[seg]] = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]]) @ R0[_SEG_INDEX[seg]]
+
+    def _entry_priors(self, graph, values, k: int, entering, present) -> None:
+        """Priors that determine a segment at the keyframe its data return (no preintegration factor
+        reaches it yet): loose pose and velocity around the initial guess; a floating segment (its
+        parent without data) gets its heading and position pinned, being a gauge."""
+        o = self.opts
+        for seg in entering:
+            floating = _PARENT[seg][0] not in present
+            self._pose_priors(graph, values, k, [seg], tilt=o.entry_tilt_sigma,
+                              heading=o.pose_prior_heading_sigma if floating else o.entry_heading_sigma,
+                              position=o.pose_prior_position_sigma if floating else o.entry_position_sigma)
+            graph.add(gtsam.PriorFactorVector(K.vel(seg, k), values.atVector(K.vel(seg, k)),
+                                              iso(3, o.entry_velocity_sigma)))
+
+    def _add_anchor(self, graph, values, k, v0, present, entering) -> None:
         """Statics, biases and priors of a (re)started smoother at keyframe ``k``."""
         o = self.opts
         st = self._statics
@@ -750,23 +882,26 @@ class StreamingEstimator:
         add_static_factors(graph, self._priors, data, o.model)
         # every IMU pose and velocity of the anchor keyframe gets a prior: with one keyframe and no
         # IMU factor yet, tilt and velocity of the distal IMUs are not determined by anything else
+        # every IMU pose and velocity of the anchor keyframe gets a prior (segments whose data just
+        # returned: the loose entry priors)
+        known = [seg for seg in SEGMENTS if seg in present and seg not in entering]
         if k == 0:
             add_gauge(graph, values.atPose3(K.pose("pelvis", k)), o.model)
-            self._pose_priors(graph, values, k, SEGMENTS[1:])
-            segs_v = SEGMENTS[1:]
-        else:
-            self._pose_priors(graph, values, k, SEGMENTS)
-            segs_v = SEGMENTS
-        for seg in segs_v:
+            known.remove("pelvis")
+        self._pose_priors(graph, values, k, known, o.pose_prior_tilt_sigma, o.pose_prior_heading_sigma,
+                          o.pose_prior_position_sigma)
+        for seg in known:
             i = _SEG_INDEX[seg]
             graph.add(gtsam.PriorFactorVector(K.vel(seg, k), np.asarray(v0[i], float),
                                               iso(3, o.velocity_prior_sigma if k else 1.0)))
+        self._entry_priors(graph, values, k, entering - {"pelvis"}, present)
 
-    def _pose_priors(self, graph, values, k, segs) -> None:
-        o = self.opts
+    def _pose_priors(self, graph, values, k, segs, tilt: float, heading: float, position: float) -> None:
+        """Pose priors at the current estimate: pelvis with the gauge noise, others with the given
+        tilt / heading (nav frame, rad) and position (m) sigmas."""
         from kinestream.estimator.noise import pelvis_gauge_noise
 
-        nz = o.model.noise
+        nz = self.opts.model.noise
         for seg in segs:
             pose = values.atPose3(K.pose(seg, k))
             if seg == "pelvis":
@@ -774,9 +909,8 @@ class StreamingEstimator:
             else:
                 R = pose.rotation().matrix()
                 cov = np.zeros((6, 6))
-                cov[:3, :3] = R.T @ np.diag([o.pose_prior_tilt_sigma ** 2] * 2
-                                            + [o.pose_prior_heading_sigma ** 2]) @ R
-                cov[3:, 3:] = np.eye(3) * o.pose_prior_position_sigma ** 2
+                cov[:3, :3] = R.T @ np.diag([tilt ** 2] * 2 + [heading ** 2]) @ R
+                cov[3:, 3:] = np.eye(3) * position ** 2
                 noise = gtsam.noiseModel.Gaussian.Covariance(cov)
             graph.add(gtsam.PriorFactorPose3(K.pose(seg, k), pose, noise))
 
@@ -805,11 +939,16 @@ class StreamingEstimator:
         return out
 
     def _read_estimate(self, kf: _Keyframe) -> None:
+        """Corrections, positions and velocities of keyframe ``kf`` from the smoother; a segment
+        without variables there keeps its newest correction and takes the pelvis' motion."""
         try:
-            D = np.empty((_NSEG, 3, 3))
+            D = self._D_live.copy()
             pos = np.empty((_NSEG, 3))
             vel = np.empty((_NSEG, 3))
             for i, seg in enumerate(SEGMENTS):
+                if seg not in kf.present:
+                    pos[i], vel[i] = pos[0], vel[0]  # pelvis first in SEGMENTS, always present
+                    continue
                 pose = self._smoother.calculateEstimatePose3(K.pose(seg, kf.k))
                 D[i] = pose.rotation().matrix() @ kf.R_fused[i].T
                 pos[i] = pose.translation()
@@ -847,8 +986,10 @@ class StreamingEstimator:
         sm = self._smoother
         try:
             marg = gtsam.Marginals(sm.getFactors(), sm.calculateEstimate())
-            keys = gtsam.KeyVector([K.pose(s, kf.k) for s in SEGMENTS])
+            segs = [s for s in SEGMENTS if s in kf.present]
+            keys = gtsam.KeyVector([K.pose(s, kf.k) for s in segs])
             cov = marg.jointMarginalCovariance(keys).fullMatrix()
+            col = {_SEG_INDEX[s]: n for n, s in enumerate(segs)}
         except RuntimeError as exc:
             log.debug("marginals failed: %s", exc)
             self._std_deg = np.full(18, np.nan)
@@ -858,12 +999,14 @@ class StreamingEstimator:
         a = angles_deg(R[None], self._M)[0]
         for j, joint in enumerate(JOINTS):
             p, d = _PROX[j], _DIST[j]
+            if p not in col or d not in col:
+                continue
             rel = R[p].T @ R[d]  # IMU_D -> IMU_P
             # δrel (distal IMU frame) = δD - rel^T δP; into the distal anatomical frame with M_D^T
             J = np.zeros((3, 12))
             J[:, 0:3] = -rel.T
             J[:, 6:9] = np.eye(3)
-            sel = np.r_[6 * p: 6 * p + 6, 6 * d: 6 * d + 6]
+            sel = np.r_[6 * col[p]: 6 * col[p] + 6, 6 * col[d]: 6 * col[d] + 6]
             C = cov[np.ix_(sel, sel)]
             C_rel = J @ C @ J.T
             Md = self._M[d]
@@ -900,8 +1043,18 @@ class StreamingEstimator:
         D = _rel_correction(D_a, D_b, t_a, t_b, t)
         Rf = np.stack([s.R_fused for s in steps])
         a = angles_deg(D @ Rf, self._M)
-        return [JointAngles(float(t[i]), a[i], self._std_deg.copy(), self._observable.copy(), "refined",
-                            self.state) for i in range(len(steps))]
+        return [self._publishable(float(t[i]), a[i], self._std_deg.copy(), steps[i].missing, "refined")
+                for i in range(len(steps))]
+
+
+def _bridge(t: np.ndarray, x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(N, 3) samples with the rows where ``valid`` is False interpolated from the valid ones."""
+    if valid.all() or not valid.any():
+        return x
+    out = x.copy()
+    for c in range(x.shape[1]):
+        out[~valid, c] = np.interp(t[~valid], t[valid], x[valid, c])
+    return out
 
 
 def statics_from_doc(doc: dict) -> tuple[Statics, dict[str, np.ndarray] | None, CalibrationState]:

@@ -126,34 +126,42 @@ class GridAssembler:
 class FusionStage:
     """One :class:`~kinestream.fusion.OrientationFilter` per IMU, stepped on the grid.
 
-    ``update(step)`` returns ``(R (7, 3, 3) IMU→nav, gyro bias (7, 3) rad/s)``, or None until every
-    filter is initialised. The held values of a silent IMU (``step.stale``) are not filtered: its
-    filter keeps its last state and, when samples return, treats the silence as a gap (no
-    integration across it, attitude uncertainty inflated), so it re-converges instead of having
-    integrated a frozen rate.
+    ``update(step)`` returns ``(R (7, 3, 3) IMU→nav, gyro bias (7, 3) rad/s, missing)``, or None until
+    the pelvis filter (the grid's reference) is initialised. ``missing`` names the IMUs whose values at
+    this step are not measurements: silent ones (``step.stale``) and ones whose filter has not started
+    (an IMU absent from the start); their rows are placeholders (identity, zero bias) that the
+    estimator must not use. The held values of a silent IMU are not filtered: its filter keeps its
+    last state and, when samples return, treats the silence as a gap (no integration across it,
+    attitude uncertainty inflated), so it re-converges instead of having integrated a frozen rate.
     """
 
     def __init__(self, params: FusionParams | None = None) -> None:
         self.filters = [OrientationFilter(params, seg) for seg in SEGMENTS]
         self.rejected_steps = 0
 
-    def update(self, step: RawStep) -> tuple[np.ndarray, np.ndarray] | None:
+    def update(self, step: RawStep) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]] | None:
         R = np.empty((len(SEGMENTS), 3, 3))
         b = np.empty((len(SEGMENTS), 3))
-        ok = True
         t = step.t_s
         acc, gyr = step.acc.tolist(), step.gyr.tolist()
         stale = step.stale
+        missing = []
         for i, f in enumerate(self.filters):
-            if not (stale and SEGMENTS[i] in stale):
+            seg = SEGMENTS[i]
+            is_stale = bool(stale) and seg in stale
+            if not is_stale:
                 a, g = acc[i], gyr[i]
                 f.step(t, a[0], a[1], a[2], g[0], g[1], g[2], 0)
             if not f.initialized:
-                ok = False
+                R[i] = np.eye(3)
+                b[i] = 0.0
+                missing.append(seg)
                 continue
+            if is_stale:
+                missing.append(seg)
             R[i] = quat_to_matrix(f.q_wxyz)
             b[i] = f.gyr_bias_rad_s
-        if not ok:
+        if missing and missing[0] == SEGMENTS[0] and not self.filters[0].initialized:
             self.rejected_steps += 1
             return None
-        return R, b
+        return R, b, tuple(missing)

@@ -19,7 +19,6 @@ of data time and at the end.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import logging
 import math
 import threading
@@ -27,25 +26,16 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from kinestream.conventions import ANGLE_COLUMNS, JOINTS, angle_columns
 from kinestream.estimator.streaming import GridStep, StreamingEstimator
 from kinestream.grid import FusionStage, GridAssembler
 from kinestream.health import LatencyWindow, ProcessMeter, RateMeter, StageHealth, health_snapshot
 from kinestream.listeners import Listener
-from kinestream.records import CalibrationState, ImuSample, JointAngles
+from kinestream.records import CalibrationState, ImuSample
 from kinestream.systemd import Watchdog, sd_notify
 
 log = logging.getLogger(__name__)
 
 STAGES = ("drivers", "fusion", "smoother", "output")
-#: Per segment, the angle columns that depend on it (a joint depends on its proximal and distal segment).
-_COLUMNS_OF: dict[str, np.ndarray] = {
-    seg: np.array([ANGLE_COLUMNS.index(c) for j in JOINTS if seg in (j.proximal, j.distal)
-                   for c in angle_columns(j)])
-    for seg in {j.proximal for j in JOINTS} | {j.distal for j in JOINTS}
-}
 
 
 @dataclass
@@ -121,10 +111,8 @@ class Pipeline:
         self._start_mono = time.monotonic()
         self.last_health: dict | None = None
         self._arrivals: collections.deque[tuple[float, float]] = collections.deque(maxlen=200_000)
-        # Steps at which an IMU was silent (the grid held its last values): their angles of the joints
-        # that depend on it are NaN, never the stale estimate (conventions.md).
-        self._stale_at: dict[float, tuple[str, ...]] = {}
-        self._stale_order: collections.deque[float] = collections.deque()
+        # IMUs silent now (the grid holds their last values; the estimator publishes NaN for their
+        # joints, never the stale estimate): segment -> output time the silence began, s
         self._stale_since: dict[str, float] = {}
         self._last_step_t = math.nan
 
@@ -199,7 +187,8 @@ class Pipeline:
             if self._t0_data != self._t0_data:
                 self._t0_data = r.t_s
             st.data_s = r.t_s - self._t0_data
-            out = self.estimator.push(GridStep(r.t_s, r.acc, r.gyr, fused[0], fused[1], r.arrival_s))
+            out = self.estimator.push(GridStep(r.t_s, r.acc, r.gyr, fused[0], fused[1], r.arrival_s,
+                                               fused[2]))
             t2 = pc()
             st.stage_s["smoother"] += t2 - t1
             self._rates["smoother"].tick()
@@ -216,7 +205,6 @@ class Pipeline:
     def _dispatch(self, out, now: float, arrival: float | None = None) -> None:
         st = self.stats
         for a in out:
-            a = self._mask_stale(a)
             if a.stage == "live":
                 st.live += 1
                 if arrival is not None:
@@ -240,11 +228,6 @@ class Pipeline:
 
     def _note_stale(self, t_s: float, stale: tuple[str, ...]) -> None:
         self._last_step_t = t_s
-        if stale:
-            self._stale_at[t_s] = stale
-            self._stale_order.append(t_s)
-            if len(self._stale_order) > 200_000:  # nothing refined for a long time: forget the oldest
-                self._stale_at.pop(self._stale_order.popleft(), None)
         for seg in stale:
             if seg not in self._stale_since:
                 self._stale_since[seg] = t_s
@@ -253,21 +236,6 @@ class Pipeline:
             log.warning("%s: samples again at %.2f s (out for %.2f s)", seg, t_s,
                         t_s - self._stale_since[seg])
             del self._stale_since[seg]
-
-    def _mask_stale(self, a: JointAngles) -> JointAngles:
-        stale = self._stale_at.get(a.t_s)
-        if a.stage != "live":
-            q = self._stale_order
-            while q and q[0] <= a.t_s:
-                self._stale_at.pop(q.popleft(), None)
-        if not stale:
-            return a
-        cols = np.concatenate([_COLUMNS_OF[s] for s in stale if s in _COLUMNS_OF])
-        angles = a.angles_deg.copy()
-        angles[cols] = np.nan
-        std = a.std_deg.copy()
-        std[cols] = np.nan
-        return dataclasses.replace(a, angles_deg=angles, std_deg=std)
 
     def _refined_age(self, a, now: float) -> float:
         """Refined latency: how long after its own step arrived the refined record is handed out, s."""

@@ -10,7 +10,8 @@ One simulated treadmill walk (26 s) with, at once:
 * on every port, the simulator's wire faults: garbage bursts (1 per s) and bit flips (2e-5 per byte),
   counted per sensor in health.
 
-These tests run the full estimator and take about a minute on a loaded machine: ``--runslow``.
+Also: one IMU absent from the start (self-calibration, and with known statics). These tests run the
+full estimator (about 20 s); the hardware-in-the-loop run over ptys runs in real time: ``--runslow``.
 """
 
 from __future__ import annotations
@@ -28,8 +29,6 @@ from kinestream.listeners import CallbackListener
 from kinestream.pipeline import Pipeline
 from kinestream.records import SampleFlag
 from kinestream.sources import open_recording
-
-pytestmark = pytest.mark.slow
 
 OUT = (14.0, 17.0)
 NAN_SPAN = (8.0, 8.1)
@@ -159,9 +158,6 @@ def test_sensor_outage_is_reported_in_health(run):
     assert all(d["errors"] > 0 for d in run["health"][-1][1]["sensors"].values())
 
 
-@pytest.mark.xfail(strict=True, reason="estimator: the held values of a silent IMU still feed the "
-                                       "smoother, so its joints take longer than 3 s to recover after "
-                                       "it returns (about 2 deg off for 6 s)")
 def test_affected_joints_recover_within_three_seconds(run):
     t, a = run["t"], run["a"]
     assert np.all(np.isfinite(a[t >= OUT[1] + 0.5][:, LEFT_ANKLE]))  # NaN only while out
@@ -170,6 +166,7 @@ def test_affected_joints_recover_within_three_seconds(run):
     assert np.all(after < before + 1.0), (before, after)  # back to the accuracy before the outage
 
 
+@pytest.mark.slow
 def test_kinestream_run_on_live_ports_with_an_unplugged_imu(tmp_path):
     """Hardware in the loop: ``kinestream run box.toml`` reads seven replayed ptys (Xbus conversation
     on every open); foot_l is unplugged for 3 s. The run stays up, says so on stderr, the left ankle
@@ -258,11 +255,56 @@ def test_imu_missing_from_the_start_is_reported_in_health(no_foot):
     assert foot["connected"] is False and foot["message"].startswith("foot_l: no samples for ")
 
 
-@pytest.mark.xfail(strict=True, reason="estimator: the orientation filters and the body model need all "
-                                       "seven IMUs before any angle is produced")
 def test_imu_missing_from_the_start_leaves_the_other_joints_flowing(no_foot):
     _, records, _ = no_foot
     refined = [r for r in records if r.stage == "refined"]
     assert len(refined) > 1000
     a = np.array([r.angles_deg for r in refined])
-    assert np.all(np.isnan(a[:, LEFT_ANKLE])) and np.isfinite(a[:, UNAFFECTED]).mean() > 0.95
+    assert np.all(np.isnan(a[:, LEFT_ANKLE])) and np.all(np.isfinite(a[:, UNAFFECTED]))
+    # self-calibrated without foot_l, the left tibia's long axis rests on a placeholder ankle centre:
+    # the left knee flows but is flagged; the other joints keep their observability flags
+    knee_l = [ANGLE_COLUMNS.index(c) for c in ANGLE_COLUMNS if c.startswith("knee_") and c.endswith("_l")]
+    obs = np.array([r.observable for r in refined])
+    assert not obs[:, knee_l].any() and obs[-1, ANGLE_COLUMNS.index("knee_flexion_r")]
+
+
+def _sagittal_shape_rmse(records, truth_csv, cols, t_from: float) -> np.ndarray:
+    """Per column: RMSE with the mean offset removed of the refined angles after ``t_from``, deg."""
+    t_true, truth = read_angle_csv(truth_csv)
+    refined = [r for r in records if r.stage == "refined" and r.t_s >= t_from]
+    t = np.array([r.t_s for r in refined])
+    e = np.array([r.angles_deg[cols] for r in refined]) - np.column_stack(
+        [np.interp(t, t_true, truth[:, c]) for c in cols])
+    return np.sqrt(np.mean((e - e.mean(axis=0)) ** 2, axis=0))
+
+
+def test_known_statics_keep_a_leg_without_its_thigh_imu_flowing(tmp_path):
+    """With vectors and axes known (calibration file or persisted state), thigh_l absent from the
+    start takes only the left hip and knee: the left shank and foot float (no joint to the pelvis)
+    and the left ankle angles flow as accurately as with all seven IMUs."""
+    import copy
+
+    from kinestream.sim import simulate, write_recording
+
+    rec = write_recording(simulate("treadmill", 20.0, seed=4), tmp_path / "sim")
+    first = StreamingEstimator(StreamingOptions(selfcal_s=8.0, init_s=3.0))
+    Pipeline(open_recording(rec / "recording.kcap"), first, []).run()
+    runs = {}
+    cut = cut_port(rec / "recording.kcap", tmp_path / "cut.kcap", "thigh_l", -1.0, 1e9)
+    for name, src in (("all", rec / "recording.kcap"), ("no_thigh_l", cut)):
+        records = []
+        est = StreamingEstimator(StreamingOptions(init_s=3.0), statics=copy.deepcopy(first.statics),
+                                 foot_M=first.foot_frames)
+        Pipeline(open_recording(src), est, [CallbackListener(records.append)]).run()
+        runs[name] = (records, est)
+    records, est = runs["no_thigh_l"]
+    refined = np.array([r.angles_deg for r in records if r.stage == "refined"])
+    gone = [i for i, c in enumerate(ANGLE_COLUMNS) if c.endswith("_l") and c.startswith(("hip_", "knee_"))]
+    assert len(refined) > 3000 and np.all(np.isnan(refined[:, gone]))
+    kept = [i for i in range(18) if i not in gone]
+    assert np.all(np.isfinite(refined[:, kept]))
+    assert est.failures == 0
+    ankle_l = [ANGLE_COLUMNS.index("ankle_dorsiflexion_l"), ANGLE_COLUMNS.index("ankle_inversion_l")]
+    with_all = _sagittal_shape_rmse(runs["all"][0], rec / "truth.csv", ankle_l, 5.0)
+    without = _sagittal_shape_rmse(records, rec / "truth.csv", ankle_l, 5.0)
+    assert np.all(without < with_all + 0.3) and np.all(without < 1.5), (with_all, without)

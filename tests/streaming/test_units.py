@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
 from kinestream.estimator.streaming import HipDriftDetector, angles_deg, hip_rotation_factor, hip_rotation_rad
-from kinestream.grid import GridAssembler
+from kinestream.grid import FusionStage, GridAssembler
 from kinestream.records import ImuSample, SampleFlag
 from kinestream.state_store import StateStore
 
@@ -50,6 +50,26 @@ def test_grid_holds_a_silent_imu_and_skips_invalid_samples():
     assert len(out) >= 25  # the grid did not stall behind the silent IMU
     assert any("foot_l" in r.stale for r in out)
     assert np.allclose(out[-1].acc[SEGMENTS.index("foot_l")], 2.0)  # last value held
+
+
+def test_fusion_stage_names_an_imu_absent_from_the_start_and_runs_the_others():
+    g = GridAssembler(max_wait_s=0.05)
+    fusion = FusionStage()
+    fused = []
+    for k in range(60):
+        t = k * 0.005
+        for seg in SEGMENTS:
+            if seg == "shank_r":
+                continue  # never sends anything
+            for r in g.push(ImuSample(seg, t, t, np.array([0.0, 0.0, 9.81]), np.zeros(3), k), 0.0):
+                fused.append((r, fusion.update(r)))
+    assert len(fused) > 40
+    for r, (R, b, missing) in fused:
+        assert missing == ("shank_r",) and "shank_r" in r.stale
+        i = SEGMENTS.index("shank_r")
+        assert np.array_equal(R[i], np.eye(3)) and np.array_equal(b[i], np.zeros(3))  # placeholder rows
+        others = [j for j in range(len(SEGMENTS)) if j != i]
+        assert np.allclose(R[others][:, 2, 2], 1.0, atol=1e-6)  # level sensors: z up
 
 
 def test_drift_detector_triggers_on_a_trend_only():
