@@ -208,7 +208,9 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
                       ji.axis_ratio)
     if vectors_known:
         out.vectors.update({k: np.asarray(v, float) for k, v in vectors_known.items()})
-    _default_far_centres(out)
+    up = {seg: np.mean(acc[seg], axis=0) / np.linalg.norm(np.mean(acc[seg], axis=0))
+          for seg in acc if seg not in absent}
+    _default_far_centres(out, up)
     _set_axes(out, step)
     fill_unidentified(out)
     if axes_known:
@@ -216,36 +218,43 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
     return out
 
 
-def _default_far_centres(out: BodyInit) -> None:
-    """A thigh or shank whose distal neighbour is absent: place its unidentified distal centre.
+def _default_far_centres(out: BodyInit, up: dict[str, np.ndarray]) -> None:
+    """A thigh or shank with one neighbour absent: place its unidentified joint centre.
 
-    The identified centre ``c`` (IMU frame, m) and the segment's hinge axis ``k`` are known; the other
-    centre is put one mean segment length ``L`` from ``c`` along the direction from ``c`` to the IMU
-    perpendicular to ``k`` (the sensor sits on the segment between its joints):
-    ``c_far = c − L · unit(c − (c·k)k)``. The segment's long axis, and with it the angles of its
-    identified joint, then carry an offset of the order of the sensor's distance from the bone over
-    its distance from the joint (the angles stay, flagged as not fully observable by the caller).
+    The identified centre ``c`` (IMU frame, m) and the segment's axis ``k`` from its identified joint
+    are known. The long axis is taken as the mean specific-force direction ``up[seg]`` (IMU frame)
+    made perpendicular to ``k``: over a walking window thighs and shanks swing about the vertical,
+    so this errs by their mean sagittal tilt (of the order of 10°), whatever the sensor mounting. The
+    other centre is one mean segment length ``L`` along it: ``c_knee = c_hip − L·u``,
+    ``c_hip = c_knee + L·u`` (and likewise knee/ankle). The angles of the identified joint then
+    carry an offset of that order (the caller flags them as not fully observable).
     """
     from kinestream.estimator.noise import NoiseParams
 
     nz = NoiseParams()
     for side in ("r", "l"):
-        for seg, near, far, joint, L in (("thigh", "hip", "knee", "hip", nz.femur_length),
-                                         ("shank", "knee", "ankle", "knee", nz.tibia_length)):
-            s_near, s_far = f"{seg}_{side}>{near}_{side}", f"{seg}_{side}>{far}_{side}"
-            ji = out.joints.get(f"{joint}_{side}")
-            if s_far in out.vectors or ji is None or ji.axis_dist is None:
+        other = "l" if side == "r" else "r"
+        for seg, (pj, dj), L in (("thigh", ("hip", "knee"), nz.femur_length),
+                                 ("shank", ("knee", "ankle"), nz.tibia_length)):
+            names = {j: f"{seg}_{side}>{j}_{side}" for j in (pj, dj)}
+            known = [j for j in (pj, dj) if names[j] in out.vectors]
+            if len(known) != 1 or f"{seg}_{side}" not in up:
                 continue
-            other = "l" if side == "r" else "r"
-            if f"{far}_{other}" in out.joints:  # the other leg's same segment: its identified length
-                L = float(np.linalg.norm(out.vectors[f"{seg}_{other}>{near}_{other}"]
-                                         - out.vectors[f"{seg}_{other}>{far}_{other}"]))
-            c = out.vectors[s_near]
-            k = ji.axis_dist / np.linalg.norm(ji.axis_dist)
-            perp = c - (c @ k) * k
+            near = known[0]
+            ji = out.joints.get(f"{near}_{side}")
+            axis = None if ji is None else (ji.axis_dist if near == pj else ji.axis_prox)
+            if axis is None:
+                continue
+            if all(f"{j}_{other}" in out.joints for j in (pj, dj)):  # the other leg's identified length
+                L = float(np.linalg.norm(out.vectors[f"{seg}_{other}>{pj}_{other}"]
+                                         - out.vectors[f"{seg}_{other}>{dj}_{other}"]))
+            k = axis / np.linalg.norm(axis)
+            g = up[f"{seg}_{side}"]
+            perp = g - (g @ k) * k
             n = float(np.linalg.norm(perp))
             u = perp / n if n > 1e-6 else _any_perpendicular(k)
-            out.vectors[s_far] = c - L * u
+            c = out.vectors[names[near]]
+            out.vectors[names[dj if near == pj else pj]] = c - L * u if near == pj else c + L * u
 
 
 def _any_perpendicular(k: np.ndarray) -> np.ndarray:
@@ -320,8 +329,11 @@ def _set_axes(out: BodyInit, step: int) -> None:
         out.axes[f"knee_{side}@{th}"] = k_t
         out.axes[f"knee_{side}@{sh}"] = k_s
         right_nav.append(_mean_nav(R[th][::step], k_t))
-        hip = out.joints[f"hip_{side}"]
-        out.axes[f"hip_{side}@{th}"] = hip.axis_dist if hip.axis_dist @ k_t > 0 else -hip.axis_dist
+        hip = out.joints.get(f"hip_{side}")
+        if hip is not None:  # (None: the pelvis IMU absent)
+            out.axes[f"hip_{side}@{th}"] = hip.axis_dist if hip.axis_dist @ k_t > 0 else -hip.axis_dist
+        else:
+            out.axes[f"hip_{side}@{th}"] = k_t
         ank = out.joints.get(f"ankle_{side}")
         if ank is None:
             out.axes[f"ankle_{side}@{sh}"] = k_s  # foot absent: the ankle flexion axis ≈ the knee's
@@ -333,10 +345,10 @@ def _set_axes(out: BodyInit, step: int) -> None:
             k_af = -k_af
         out.axes[f"ankle_{side}@{ft}"] = k_af
         log.debug("knee_%s sign cue %.3f", side, flex_cue)
-    if not right_nav:
+    axes_p = [out.joints[f"hip_{s}"].axis_prox for s in ("r", "l") if f"hip_{s}" in out.joints]
+    if not right_nav or not axes_p:
         return
     right = sum(right_nav)
-    axes_p = [out.joints[f"hip_{s}"].axis_prox for s in ("r", "l") if f"hip_{s}" in out.joints]
     axes_p = [a if _mean_nav(R["pelvis"][::step], a) @ right > 0 else -a for a in axes_p]
     k = sum(axes_p)
     out.axes["hip@pelvis"] = k / np.linalg.norm(k)

@@ -540,8 +540,12 @@ class StreamingEstimator:
         bi = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors, axes_known,
                              absent=absent)
         self._set_unpublished(absent)
-        pelvis_up = frames.mean_up(acc["pelvis"]) if known is None or known.pelvis_up is None else \
-            np.asarray(known.pelvis_up, float)
+        if known is not None and known.pelvis_up is not None:
+            pelvis_up = np.asarray(known.pelvis_up, float)
+        elif "pelvis" in absent:
+            pelvis_up = np.array([0.0, 0.0, 1.0])  # placeholder: the hips are not published
+        else:
+            pelvis_up = frames.mean_up(acc["pelvis"])
         nz = self.opts.model.noise
         if known is None:
             vsig = {n: nz.vector_prior_sigma for n in bi.vectors}
@@ -589,9 +593,9 @@ class StreamingEstimator:
         self-calibration cannot place the joint centres next to an absent IMU: a thigh or shank
         absent leaves its leg's anatomical frames undetermined (all three joints of that side NaN;
         with a thigh absent the pelvis axis comes from one hip, so the other hip is flagged); a
-        foot absent leaves the tibia's long axis from a placeholder ankle centre
-        (:func:`~kinestream.estimator.init.initialise`), so that side's knee angles flow but are
-        flagged not observable (a constant offset is possible).
+        foot (the pelvis) absent leaves the tibia's (both femurs') long axis on a placeholder joint
+        centre (:func:`~kinestream.estimator.init.initialise`), so that side's knee (both knees)
+        flow but are flagged not observable (a constant offset is possible).
         """
         self._nan_cols = np.zeros(18, dtype=bool)
         self._doubtful_cols = np.zeros(18, dtype=bool)
@@ -604,9 +608,10 @@ class StreamingEstimator:
                         self._nan_cols[joint_slice(joint)] = True
                     elif joint.name == "hip" and seg.startswith("thigh_"):
                         self._doubtful_cols[joint_slice(joint)] = True  # shared pelvis axis from one hip
-            elif seg.startswith("foot_"):
-                knee = next(joint for joint in JOINTS if joint.name == "knee" and joint.side == seg[-1])
-                self._doubtful_cols[joint_slice(knee)] = True
+            else:  # the pelvis: both femurs' hip centres; a foot: its tibia's ankle centre
+                for joint in JOINTS:
+                    if joint.name == "knee" and (seg == "pelvis" or joint.side == seg[-1]):
+                        self._doubtful_cols[joint_slice(joint)] = True
 
     def _publishable(self, t_s: float, angles: np.ndarray, std: np.ndarray, missing: tuple[str, ...],
                      stage: str) -> JointAngles:
@@ -763,7 +768,7 @@ class StreamingEstimator:
         self._pose_priors(graph, values, k, floating, tilt=1.0, heading=0.5, position=1.0)
         if self.opts.hip_drift:
             for side, sign in _HIP_SIGN.items():
-                if self.drift.drifting[side] and f"thigh_{side}" in present:
+                if self.drift.drifting[side] and {"pelvis", f"thigh_{side}"} <= present:
                     th = _SEG_INDEX[f"thigh_{side}"]
                     graph.add(hip_rotation_factor(
                         K.pose("pelvis", k), K.pose(f"thigh_{side}", k), self._M[0], self._M[th], sign,
@@ -772,8 +777,9 @@ class StreamingEstimator:
                     self.drift_factors += 1
         # weak prior on the pelvis velocity: the common velocity of all IMUs is a gauge that only the
         # first keyframe's prior fixes; without it the window becomes ill-conditioned after a while
-        graph.add(gtsam.PriorFactorVector(K.vel("pelvis", k), np.zeros(3),
-                                          iso(3, self.opts.velocity_gauge_sigma)))
+        if "pelvis" in present:
+            graph.add(gtsam.PriorFactorVector(K.vel("pelvis", k), np.zeros(3),
+                                              iso(3, self.opts.velocity_gauge_sigma)))
         if first:
             self._add_anchor(graph, values, k, v_prev, present, entering)
         else:
@@ -838,15 +844,21 @@ class StreamingEstimator:
 
     def _align_heading(self, R0: np.ndarray, seg: str, present: frozenset[str]) -> None:
         """Initial guess of a segment whose data return: turn it about nav z so that its hinge axis
-        agrees with its parent's in the horizontal plane (its fused heading did not follow the
-        segment while it was silent)."""
-        if seg == "pelvis" or _PARENT[seg][0] not in present:
+        agrees with its parent's (the pelvis: with a thigh's) in the horizontal plane (its fused
+        heading did not follow the segment while it was silent)."""
+        if seg == "pelvis":  # the pelvis to a thigh with data (the hip axes)
+            child = next((c for c in ("thigh_r", "thigh_l") if c in present), None)
+            if child is None:
+                return
+            ref, a_ref, a_own = child, _PARENT[child][2], _PARENT[child][1]
+        elif _PARENT[seg][0] in present:
+            ref, a_ref, a_own = _PARENT[seg]
+        else:
             return
-        parent, a_par, a_own = _PARENT[seg]
         axes = self._statics.axes
-        if a_par not in axes or a_own not in axes:
+        if a_ref not in axes or a_own not in axes:
             return
-        u = R0[_SEG_INDEX[parent]] @ np.asarray(axes[a_par], float)
+        u = R0[_SEG_INDEX[ref]] @ np.asarray(axes[a_ref], float)
         v = R0[_SEG_INDEX[seg]] @ np.asarray(axes[a_own], float)
         if math.hypot(u[0], u[1]) < 0.3 or math.hypot(v[0], v[1]) < 0.3:
             return  # axis near vertical: its heading says nothing
@@ -860,10 +872,14 @@ class StreamingEstimator:
         parent without data) gets its heading and position pinned, being a gauge."""
         o = self.opts
         for seg in entering:
-            floating = _PARENT[seg][0] not in present
+            if seg == "pelvis":
+                floating = not {"thigh_r", "thigh_l"} & present
+            else:
+                floating = _PARENT[seg][0] not in present
             self._pose_priors(graph, values, k, [seg], tilt=o.entry_tilt_sigma,
                               heading=o.pose_prior_heading_sigma if floating else o.entry_heading_sigma,
-                              position=o.pose_prior_position_sigma if floating else o.entry_position_sigma)
+                              position=o.pose_prior_position_sigma if floating else o.entry_position_sigma,
+                              pelvis_gauge=False)
             graph.add(gtsam.PriorFactorVector(K.vel(seg, k), values.atVector(K.vel(seg, k)),
                                               iso(3, o.entry_velocity_sigma)))
 
@@ -885,7 +901,7 @@ class StreamingEstimator:
         # every IMU pose and velocity of the anchor keyframe gets a prior (segments whose data just
         # returned: the loose entry priors)
         known = [seg for seg in SEGMENTS if seg in present and seg not in entering]
-        if k == 0:
+        if k == 0 and "pelvis" in known:
             add_gauge(graph, values.atPose3(K.pose("pelvis", k)), o.model)
             known.remove("pelvis")
         self._pose_priors(graph, values, k, known, o.pose_prior_tilt_sigma, o.pose_prior_heading_sigma,
@@ -894,17 +910,18 @@ class StreamingEstimator:
             i = _SEG_INDEX[seg]
             graph.add(gtsam.PriorFactorVector(K.vel(seg, k), np.asarray(v0[i], float),
                                               iso(3, o.velocity_prior_sigma if k else 1.0)))
-        self._entry_priors(graph, values, k, entering - {"pelvis"}, present)
+        self._entry_priors(graph, values, k, entering, present)
 
-    def _pose_priors(self, graph, values, k, segs, tilt: float, heading: float, position: float) -> None:
-        """Pose priors at the current estimate: pelvis with the gauge noise, others with the given
-        tilt / heading (nav frame, rad) and position (m) sigmas."""
+    def _pose_priors(self, graph, values, k, segs, tilt: float, heading: float, position: float,
+                     pelvis_gauge: bool = True) -> None:
+        """Pose priors at the current estimate: the pelvis with the gauge noise (``pelvis_gauge``),
+        others with the given tilt / heading (nav frame, rad) and position (m) sigmas."""
         from kinestream.estimator.noise import pelvis_gauge_noise
 
         nz = self.opts.model.noise
         for seg in segs:
             pose = values.atPose3(K.pose(seg, k))
-            if seg == "pelvis":
+            if seg == "pelvis" and pelvis_gauge:
                 noise = pelvis_gauge_noise(nz, pose.rotation().matrix())
             else:
                 R = pose.rotation().matrix()
@@ -943,16 +960,20 @@ class StreamingEstimator:
         without variables there keeps its newest correction and takes the pelvis' motion."""
         try:
             D = self._D_live.copy()
-            pos = np.empty((_NSEG, 3))
-            vel = np.empty((_NSEG, 3))
+            pos = np.zeros((_NSEG, 3))
+            vel = np.zeros((_NSEG, 3))
+            ref = None
             for i, seg in enumerate(SEGMENTS):
                 if seg not in kf.present:
-                    pos[i], vel[i] = pos[0], vel[0]  # pelvis first in SEGMENTS, always present
                     continue
                 pose = self._smoother.calculateEstimatePose3(K.pose(seg, kf.k))
                 D[i] = pose.rotation().matrix() @ kf.R_fused[i].T
                 pos[i] = pose.translation()
                 vel[i] = self._smoother.calculateEstimateVector(K.vel(seg, kf.k))
+                ref = i if ref is None else ref
+            for i, seg in enumerate(SEGMENTS):
+                if seg not in kf.present and ref is not None:
+                    pos[i], vel[i] = pos[ref], vel[ref]
         except RuntimeError:
             return
         kf.D = D

@@ -268,10 +268,10 @@ def test_imu_missing_from_the_start_leaves_the_other_joints_flowing(no_foot):
     assert not obs[:, knee_l].any() and obs[-1, ANGLE_COLUMNS.index("knee_flexion_r")]
 
 
-def _sagittal_shape_rmse(records, truth_csv, cols, t_from: float) -> np.ndarray:
-    """Per column: RMSE with the mean offset removed of the refined angles after ``t_from``, deg."""
+def _sagittal_shape_rmse(records, truth_csv, cols, t_from: float, t_to: float = np.inf) -> np.ndarray:
+    """Per column: RMSE with the mean offset removed of the refined angles in [t_from, t_to), deg."""
     t_true, truth = read_angle_csv(truth_csv)
-    refined = [r for r in records if r.stage == "refined" and r.t_s >= t_from]
+    refined = [r for r in records if r.stage == "refined" and t_from <= r.t_s < t_to]
     t = np.array([r.t_s for r in refined])
     e = np.array([r.angles_deg[cols] for r in refined]) - np.column_stack(
         [np.interp(t, t_true, truth[:, c]) for c in cols])
@@ -308,3 +308,35 @@ def test_known_statics_keep_a_leg_without_its_thigh_imu_flowing(tmp_path):
     with_all = _sagittal_shape_rmse(runs["all"][0], rec / "truth.csv", ankle_l, 5.0)
     without = _sagittal_shape_rmse(records, rec / "truth.csv", ankle_l, 5.0)
     assert np.all(without < with_all + 0.3) and np.all(without < 1.5), (with_all, without)
+
+
+def test_a_silent_pelvis_takes_only_the_hips(tmp_path):
+    """The pelvis IMU (the grid's clock) out for 3 s: the grid runs on another IMU's samples, the
+    hips are NaN while it is out, knees and ankles keep flowing, and the hips come back."""
+    from kinestream.sim import simulate, write_recording
+
+    rec = write_recording(simulate("treadmill", 22.0, seed=3), tmp_path / "sim")
+    out_s = (12.0, 15.0)
+    cut = cut_port(rec / "recording.kcap", tmp_path / "cut.kcap", "pelvis", *out_s)
+    records = []
+    pipe = Pipeline(open_recording(cut), StreamingEstimator(StreamingOptions(selfcal_s=5.0, init_s=3.0)),
+                    [CallbackListener(records.append)])
+    pipe.run()
+    refined = [r for r in records if r.stage == "refined"]
+    t = np.array([r.t_s for r in refined])
+    a = np.array([r.angles_deg for r in refined])
+    assert np.all(np.diff(t) > 0) and abs(len(t) / (t[-1] - t[0]) - 200.0) < 3.0  # no step lost
+    hips = [i for i, c in enumerate(ANGLE_COLUMNS) if c.startswith("hip_")]
+    rest = [i for i in range(18) if i not in hips]
+    during = (t >= out_s[0] + 0.3) & (t < out_s[1] - 0.1)
+    assert during.sum() > 400 and np.all(np.isnan(a[during][:, hips]))
+    assert np.all(np.isfinite(a[:, rest]))
+    assert np.all(np.isfinite(a[t >= out_s[1] + 0.5][:, hips]))
+    cols = [ANGLE_COLUMNS.index(c) for c in ("knee_flexion_r", "knee_flexion_l", "ankle_dorsiflexion_r")]
+    before = _sagittal_shape_rmse(records, rec / "truth.csv", cols, 7.0, out_s[0] - 0.2)
+    while_out = _sagittal_shape_rmse(records, rec / "truth.csv", cols, out_s[0] - 0.2, out_s[1] + 0.5)
+    assert np.all(while_out < before + 1.0), (before, while_out)
+    hip_flex = [ANGLE_COLUMNS.index(c) for c in ("hip_flexion_r", "hip_flexion_l")]
+    before = _sagittal_shape_rmse(records, rec / "truth.csv", hip_flex, 7.0, out_s[0] - 0.2)
+    after = _sagittal_shape_rmse(records, rec / "truth.csv", hip_flex, out_s[1] + 3.0, 22.0)
+    assert np.all(after < before + 1.0), (before, after)

@@ -52,6 +52,26 @@ def test_grid_holds_a_silent_imu_and_skips_invalid_samples():
     assert np.allclose(out[-1].acc[SEGMENTS.index("foot_l")], 2.0)  # last value held
 
 
+def test_grid_runs_on_another_imu_while_the_pelvis_is_silent():
+    g = GridAssembler(max_wait_s=0.05)
+    out = []
+    for k in range(100):
+        t = k * 0.005
+        for seg in SEGMENTS:
+            if seg == "pelvis" and 0.2 <= t < 0.3:
+                continue  # the pelvis is out for 0.1 s
+            out += g.push(_s(seg, t, t), 0.0)
+    times = np.array([r.t_s for r in out])
+    assert np.all(np.diff(times) > 0) and times[-1] > 0.45
+    assert np.allclose(np.diff(times), 0.005)  # one step per sample period throughout: no step lost
+    assert g.reference == "pelvis" and g.reference_switches == 2  # away and back
+    out_span = [r for r in out if 0.26 <= r.t_s < 0.3]
+    assert out_span and all(r.stale == ("pelvis",) for r in out_span)
+    assert all(r.stale == () for r in out if r.t_s >= 0.3 or r.t_s < 0.2)
+    for r in out_span:
+        assert np.allclose(r.acc[1:], r.t_s)  # the other IMUs are measurements, not held values
+
+
 def test_fusion_stage_names_an_imu_absent_from_the_start_and_runs_the_others():
     g = GridAssembler(max_wait_s=0.05)
     fusion = FusionStage()
