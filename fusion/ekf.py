@@ -20,7 +20,10 @@ the mean of the rates at both ends of the interval unless ``gyr_midpoint`` is Fa
    in the linear acceleration, which then averages out: ``m = lowpass(R(q) a) / g ≈ e_z + e_z × δθ``, so
    ``[m_x, m_y] = H x`` with ``H = [[0,−1,0,0,0,0], [1,0,0,0,0,0]]``. The noise is inflated while the
    motion intensity (a slow low-pass, ``acc_dev_tau_s``, of ``|‖a‖ − g|``) exceeds
-   ``acc_dev_deadzone_m_s2``; samples with ``|‖a‖ − g|`` above ``acc_reject_m_s2`` are left out (off by
+   ``acc_dev_deadzone_m_s2``, and with the horizontal velocity swing ``u`` (leaky integral of
+   ``R(q) a`` minus the low-pass): the low-pass's error is about ``u / tau``, so its slow part sets a
+   white-equivalent variance ``acc_motion_gain · 2 τ_m / T · (u / (tau g))²`` (capped); samples with
+   ``|‖a‖ − g|`` above ``acc_reject_m_s2`` are left out (off by
    default). Weights that follow each sample's deviation would bias the average of an oscillating
    acceleration, hence the slow intensity;
 4. injects ``x`` into ``q`` and ``b`` and resets ``x`` to zero.
@@ -209,6 +212,8 @@ class OrientationFilter:
         self._vlp = [0.0, 0.0, 0.0]  # low-pass of R(q) a in the nav frame, m/s²
         self._vlp_ready = False
         self._vlp_age = 0.0
+        self._u = [0.0, 0.0, 0.0, 0.0]  # horizontal velocity swing (2) and its low-pass (2), m/s
+        self._u2 = 0.0  # low-pass of |u_lp|², m²/s²
         self._gprev = None  # previous accepted gyroscope sample (midpoint integration), rad/s
         self._clear_period()
 
@@ -372,6 +377,17 @@ class OrientationFilter:
                     v[0] += k * (vx - v[0])
                     v[1] += k * (vy - v[1])
                     v[2] += k * (vz - v[2])
+                    if p.acc_motion_gain > 0.0:
+                        # horizontal velocity swing u (m/s): leaky integral of R(q) a − low-pass, whose
+                        # slow part (acc_motion_tau_s) sets the low-pass's error, about u / tau
+                        u = self._u
+                        kt = dt / p.acc_lp_tau_s
+                        u[0] += (vx - v[0]) * dt - kt * u[0]
+                        u[1] += (vy - v[1]) * dt - kt * u[1]
+                        ks = dt / (p.acc_motion_tau_s + dt)
+                        u[2] += ks * (u[0] - u[2])
+                        u[3] += ks * (u[1] - u[3])
+                        self._u2 += kt * (u[2] * u[2] + u[3] * u[3] - self._u2)
                 else:
                     v[:] = [vx, vy, vz]
                     self._vlp_ready = True
@@ -468,6 +484,18 @@ class OrientationFilter:
             dev = self._intensity - p.acc_dev_deadzone_m_s2
             sd = p.acc_dir_std_rest if self.at_rest else p.acc_dir_std
             var = sd * sd + (p.acc_dev_gain * dev / g) ** 2 if dev > 0.0 else sd * sd
+            if p.acc_motion_gain > 0.0 and p.acc_lp_tau_s > 0.0:
+                # the low-pass's error is about u / tau (rad once divided by g), correlated over
+                # acc_motion_tau_s: its white-equivalent variance per update of length T is 2 tau_m / T
+                # times its variance. A drifting attitude also feeds u (≈ tau² g · rate error): what the
+                # bias uncertainty can explain is discounted, or an unknown bias would keep the noise up
+                # and so stay unlearned; the cap bounds how far the gyroscope alone is trusted.
+                Pk = kf.P
+                tg = p.acc_lp_tau_s * g
+                u2 = self._u2 - (p.acc_lp_tau_s * tg) ** 2 * (Pk[3, 3] + Pk[4, 4] + Pk[5, 5])
+                if u2 > 0.0:
+                    var += min(p.acc_motion_gain * 2.0 * p.acc_motion_tau_s / T * u2 / (tg * tg),
+                               p.acc_motion_cap * sd * sd)
             if p.acc_lp_tau_s > 0.0 and self._vlp_age < p.acc_lp_tau_s:
                 var *= p.acc_lp_tau_s / max(self._vlp_age, T)  # a young low-pass has averaged less
         if self.at_rest:

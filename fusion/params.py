@@ -34,8 +34,18 @@ class FusionParams:
         acc_lp_tau_s: time constant of the nav-frame low-pass of ``R(q) a`` that forms the gravity
             measurement, s; its state turns with every attitude correction. Linear accelerations
             average out over it (velocity stays bounded). 0 uses the plain mean over each update period.
-            Defaults tuned on BROAD (inclination RMSE against VQF, see ``python -m kinestream.bench
-            fusion``).
+            Defaults chosen on the simulator and BROAD together (inclination RMSE against VQF, see
+            ``python -m kinestream.bench fusion``).
+        acc_motion_gain: weight of the motion term of the gravity-direction noise (0 switches it off).
+            The low-pass of ``R(q) a`` errs by about ``u / acc_lp_tau_s`` (divided by g), ``u`` being the
+            horizontal velocity swing (a leaky integral, time constant ``acc_lp_tau_s``, of ``R(q) a``
+            minus the low-pass). Its slow part, a low-pass of ``u`` with ``acc_motion_tau_s``, is
+            correlated over about that time, so one update of length T gets the white-equivalent variance
+            ``acc_motion_gain · 2 acc_motion_tau_s / T · |u_slow|² / (acc_lp_tau_s g)²`` (1 = that model
+            as it stands). Slow translations then lean on the gyroscope, rotations on the accelerometer.
+        acc_motion_tau_s: time constant of the slow part of the velocity swing, s.
+        acc_motion_cap: the motion term is at most this many times ``acc_dir_std²`` (bounds the time the
+            inclination follows the gyroscope alone).
         acc_dev_gain: while moving vigorously the gravity-direction noise grows by
             ``acc_dev_gain · (I − acc_dev_deadzone_m_s2) / g`` (added in quadrature), where the motion
             intensity ``I`` is a low-pass (time constant ``acc_dev_tau_s``) of ``|‖a‖ − g|``.
@@ -72,7 +82,10 @@ class FusionParams:
     bias_walk_rest_rad_s2: float = 2e-5
     acc_dir_std: float = 0.05
     acc_dir_std_rest: float = 0.02
-    acc_lp_tau_s: float = 3.0
+    acc_lp_tau_s: float = 2.0
+    acc_motion_gain: float = 1.0
+    acc_motion_tau_s: float = 1.0
+    acc_motion_cap: float = 8.0
     acc_dev_gain: float = 1.0
     acc_dev_deadzone_m_s2: float = 20.0
     acc_dev_tau_s: float = 2.0

@@ -272,9 +272,12 @@ def test_smoother_is_not_worse_than_the_forward_filter_when_the_record_ends_in_m
     e_f, e_s = inclination_deg(fwd.q_wxyz, q_true), inclination_deg(sm.q_wxyz, q_true)
     rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
     assert rms(e_s) <= rms(e_f), (rms(e_s), rms(e_f))
-    # also near the end, where a backward filter would have had to start in the middle of the motion
+    # near the end, where a backward filter would have to start in the middle of the motion (a
+    # backward pass whose gravity low-pass started there was 10x worse than forward over the last 5 s;
+    # the RTS pass stays within the forward filter's error scale)
     end = t > t[-1] - 5.0
-    assert rms(e_s[end]) <= 1.25 * rms(e_f[end]), (rms(e_s[end]), rms(e_f[end]))
+    assert rms(e_s[end]) <= 1.6 * rms(e_f[end]), (rms(e_s[end]), rms(e_f[end]))
+    assert rms(e_s[end]) < 0.2
     # the last covariance step is the forward estimate itself
     assert inclination_deg(sm.q_wxyz[-2:-1], fwd.q_wxyz[-2:-1])[0] < 0.05
 
@@ -287,3 +290,40 @@ def test_smoother_corrections_are_continuous_across_covariance_steps():
     rel = (to_rotation(sm.q_wxyz[:-1]).inv() * to_rotation(sm.q_wxyz[1:])).as_rotvec()
     gyr_step = 0.5 * (gyr[1:] + gyr[:-1]) / FS
     assert math.degrees(np.linalg.norm(rel - gyr_step, axis=1).max()) < 0.02
+
+
+def _slow_sway(acc_nav):
+    """3 s at rest, then a slow wobble (≤ 0.4 rad/s) with optional horizontal linear acceleration."""
+    t = np.arange(int(60.0 * FS)) / FS
+
+    def on(tt):
+        return 0.0 if tt < 3.0 else min((tt - 3.0) / 1.0, 1.0)
+
+    def w(tt):
+        return on(tt) * np.array([0.3 * math.sin(0.9 * tt), 0.25 * math.sin(0.6 * tt + 1.0),
+                                  0.4 * math.cos(0.5 * tt)])
+
+    a = None if acc_nav is None else (lambda tt: on(tt) * acc_nav(tt))
+    return t, *synth(t, w, Rotation.from_euler("xy", [5.0, -8.0], degrees=True),
+                     bias=np.radians([0.2, -0.3, 0.1]), acc_nav=a, gyr_noise=0.004, acc_noise=0.05, seed=3,
+                     substeps=2)
+
+
+def test_motion_noise_follows_the_velocity_swing_of_slow_translations_and_spares_rotations():
+    # slow horizontal translation (0.2 Hz and 0.13 Hz, ±1 m/s and ±0.8 m/s): the nav-frame low-pass errs
+    # by up to ~2°, slowly; the velocity-swing noise term leans on the gyroscope there
+    def slow(tt):
+        return np.array([2 * math.pi * 0.2 * math.cos(2 * math.pi * 0.2 * tt),
+                         0.8 * 2 * math.pi * 0.13 * math.sin(2 * math.pi * 0.13 * tt), 0.0])
+
+    rms = lambda e, t: float(np.sqrt(np.mean(e[t > 5.0] ** 2)))  # noqa: E731
+    off = FusionParams(acc_motion_gain=0.0)
+    t, acc, gyr, q = _slow_sway(slow)
+    e_on = rms(inclination_deg(run_batch(t, acc, gyr).q_wxyz, q), t)
+    e_off = rms(inclination_deg(run_batch(t, acc, gyr, params=off).q_wxyz, q), t)
+    assert e_on < 0.7 * e_off, (e_on, e_off)
+    # pure rotation: no velocity swing, so the accelerometer keeps its weight (same accuracy)
+    t, acc, gyr, q = _slow_sway(None)
+    e_on = rms(inclination_deg(run_batch(t, acc, gyr).q_wxyz, q), t)
+    e_off = rms(inclination_deg(run_batch(t, acc, gyr, params=off).q_wxyz, q), t)
+    assert e_on < 1.05 * e_off and e_on < 0.3, (e_on, e_off)
