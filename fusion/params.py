@@ -48,7 +48,9 @@ class FusionParams:
             inclination follows the gyroscope alone).
         acc_dev_gain: while moving vigorously the gravity-direction noise grows by
             ``acc_dev_gain · (I − acc_dev_deadzone_m_s2) / g`` (added in quadrature), where the motion
-            intensity ``I`` is a low-pass (time constant ``acc_dev_tau_s``) of ``|‖a‖ − g|``.
+            intensity ``I`` is a low-pass (time constant ``acc_dev_tau_s``) of ``|‖a‖ − g|``. Off (0) by
+            default: the velocity-swing term covers vigorous motion, and on BROAD fast translation this
+            term only cost accuracy.
         acc_dev_deadzone_m_s2: intensities up to this do not inflate the noise, m/s².
         acc_dev_tau_s: time constant of the motion intensity, s. It is slow on purpose: ordinary
             accelerations average out in the nav frame, and weights that follow each sample's deviation
@@ -86,7 +88,7 @@ class FusionParams:
     acc_motion_gain: float = 1.0
     acc_motion_tau_s: float = 1.0
     acc_motion_cap: float = 8.0
-    acc_dev_gain: float = 1.0
+    acc_dev_gain: float = 0.0
     acc_dev_deadzone_m_s2: float = 20.0
     acc_dev_tau_s: float = 2.0
     acc_reject_m_s2: float = math.inf
