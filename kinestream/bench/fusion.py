@@ -1,6 +1,6 @@
 """Accuracy and cost of the orientation front end, side by side with VQF (6D) and Madgwick (imufusion).
 
-``python -m kinestream.bench fusion [--quick] [--broad DIR] [--seeds 1 2 3] [--duration S]``
+``python -m kinestream.bench fusion [--quick] [--broad DIR] [--seeds 1 2 3] [--duration S] [--match TEXT]``
 
 Cases: simulator runs with truth (treadmill, home, calibration; several seeds; all seven IMUs of a
 run pooled) when :func:`kinestream.sim.simulate` is available, and the BROAD trials (one real IMU with
@@ -55,7 +55,9 @@ class Case:
 # ---------------------------------------------------------------------------- methods
 #: sensor model per data source: the simulator's gyroscope samples the instantaneous rate (midpoint
 #: integration, the default); BROAD's myon gyroscope behaves like a mean rate over the sample interval
-#: (measured: midpoint integration raises its fast-rotation inclination RMSE from 1.0° to 1.6°).
+#: (measured: midpoint integration raises its fast-rotation inclination RMSE from 1.0° to 1.6°, while the
+#: end-of-interval rule doubles the simulator's treadmill RMSE, 0.21° -> 0.44°: a property of the sensor,
+#: not a tuning choice).
 GROUP_PARAMS: dict[str, FusionParams] = {"broad": FusionParams(gyr_midpoint=False)}
 
 
@@ -247,6 +249,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--duration", type=float, default=None, help="simulator run length, s (default 60)")
     ap.add_argument("--no-sim", action="store_true", help="skip the simulator cases")
     ap.add_argument("--no-broad", action="store_true", help="skip the BROAD trials")
+    ap.add_argument("--match", nargs="+", default=None, metavar="TEXT",
+                    help="only cases whose name contains one of these (e.g. tapping treadmill/s1)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     seeds = args.seeds or ([1] if args.quick else [1, 2, 3])
@@ -260,6 +264,8 @@ def main(argv: list[str]) -> int:
             cases += list(broad_cases(args.broad, args.quick))
         else:
             print(f"BROAD folder {args.broad} not found: real-data cases skipped (pass --broad DIR)")
+    if args.match:
+        cases = [c for c in cases if any(m in c.name for m in args.match)]
     if not cases:
         print("no cases to run")
         return 1
@@ -276,6 +282,9 @@ def main(argv: list[str]) -> int:
           + (f": {', '.join(worse_incl)}" if worse_incl else ""))
     print(f"ekf heading drift above 1.5x vqf in {len(worse_drift)}/{len(rows)} cases"
           + (f": {', '.join(worse_drift)}" if worse_drift else ""))
+    worse_smooth = [k for k, p in rows if p["ekf-smooth"].incl_rmse_deg > p["ekf"].incl_rmse_deg]
+    print(f"ekf-smooth inclination worse than ekf in {len(worse_smooth)}/{len(rows)} cases"
+          + (f": {', '.join(worse_smooth)}" if worse_smooth else ""))
     us = np.mean([p["ekf"].us_per_sample for _, p in rows])
     print(f"ekf cost {us:.1f} µs/sample -> 7 IMUs x 200 Hz = {us * 1400 / 1e4:.2f} % of one core")
     return 0
