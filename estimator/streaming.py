@@ -63,6 +63,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from kinestream.conventions import GRAVITY, JOINTS, SEGMENTS, joint_angles_rad, joint_slice
 from kinestream.estimator import frames, init
 from kinestream.estimator import keys as K
+from kinestream.estimator import recalibration as recal
 from kinestream.estimator.bodymodel import (
     ModelOptions,
     StaticPriors,
@@ -125,6 +126,8 @@ class StreamingOptions:
             arrive), around the initial guess; the joint factors and the following preintegration
             factors then place it.
         model: graph structure and noise (shared with the offline solve).
+        recal: donning / doffing / slip detection and re-calibration
+            (:class:`~kinestream.estimator.recalibration.RecalibrationOptions`).
     """
 
     keyframe_rate_hz: float = 10.0
@@ -158,6 +161,7 @@ class StreamingOptions:
     entry_position_sigma: float = 0.1
     entry_velocity_sigma: float = 1.0
     model: ModelOptions = field(default_factory=ModelOptions)
+    recal: recal.RecalibrationOptions = field(default_factory=recal.RecalibrationOptions)
 
 
 @dataclass
@@ -423,6 +427,25 @@ class StreamingEstimator:
         self._nan_cols = np.zeros(18, dtype=bool)
         self._doubtful_cols = np.zeros(18, dtype=bool)
         self._last_present: frozenset[str] = frozenset(SEGMENTS)
+        # donning / slip (see the module docstring of estimator/recalibration.py)
+        self._donning = recal.DonningDetector(self.opts.recal)
+        self._rbuf: recal.StepBuffer | None = None
+        self._ref_ident: recal.Identified | None = None
+        self._pending: str | None = None  # None, "donning" or "slip"
+        self._suspects: frozenset[str] = frozenset()
+        self._attempts = 0
+        self._anchor_loose: frozenset[str] = frozenset()  # re-calibrated IMUs at the next anchor
+        self._buffer_from = -math.inf  # grid time from which steps enter the re-identification buffer
+        self._last_check_t = -math.inf
+        self._settle: dict[str, float] = {}  # segment -> time its joints are observable again
+        self._recal_cols = np.zeros(18, dtype=bool)  # flagged not observable by the above
+        self._recalibrated = False
+        self._pelvis_recalibrated = False
+        self._calibrated_names: set[str] = set()  # statics still calibrated while others are re-identified
+        self.recalibrations = 0
+        self.mounting_checks = 0
+        self.check_cpu_s = 0.0
+        self.last_recalibration: dict | None = None
 
     # ----------------------------------------------------------------------------- public
     @property
@@ -581,6 +604,17 @@ class StreamingEstimator:
         self._warm_D = {id(s): np.stack([bi.R[seg][j] @ Rf[seg][j].T for seg in SEGMENTS])
                         for j, s in enumerate(warm) if j % self._spk == 0}
         self._D_init = D0
+        ro = self.opts.recal
+        self._rbuf = recal.StepBuffer(ro.buffer_s, ro.buffer_rate_hz, rate, ro.motion_rate_rad_s)
+        moving_frac = float(np.mean([bool(m) for m in self._warm_moving])) if self._warm_moving else 0.0
+        if known is None and moving_frac >= ro.min_moving_fraction:
+            # the self-calibration is the reference of later mounting checks (same method, same biases)
+            self._ref_ident = recal.Identified(
+                dict(self._statics.vectors), dict(self._statics.axes), np.asarray(pelvis_up, float),
+                dict(self._foot_M), np.stack([bi.R[seg][-1] for seg in SEGMENTS]),
+                np.stack([Rf[seg][-1] for seg in SEGMENTS]), absent, 0.0, None,
+                {k: (float(j.rms_m_s2), float(j.axis_ratio)) for k, j in bi.joints.items()})
+        self._last_check_t = warm[-1].t_s
         for s in warm:
             out += self._stream(s)
         self._warm_D = {}
@@ -622,8 +656,196 @@ class StreamingEstimator:
         if nan.any():
             angles = np.where(nan, np.nan, angles)
             std = np.where(nan, np.nan, std)
-        obs = self._observable & ~self._doubtful_cols & ~nan
+        obs = self._observable & ~self._doubtful_cols & ~nan & ~self._recal_cols
         return JointAngles(t_s, angles, std, obs, stage, self.state)
+
+    # ----------------------------------------------------------------------------- donning / slip
+    def recalibration_health(self) -> dict:
+        """Health block of the mounting watch: counters, pending check, newest re-calibration."""
+        return {"recalibrations": self.recalibrations, "donnings": self._donning.donnings,
+                "doffings": self._donning.doffings, "sensors_off": self._donning.off,
+                "mounting_checks": self.mounting_checks, "check_cpu_s": round(self.check_cpu_s, 3),
+                "pending": self._pending, "suspects": sorted(self._suspects),
+                "last": self.last_recalibration}
+
+    def _watch_mounting(self, step: GridStep) -> list[JointAngles]:
+        """Per grid step: donning detector, re-identification buffer, and the mounting checks."""
+        ro = self.opts.recal
+        w = step.gyr - step.gyr_bias
+        present = np.array([seg not in step.missing for seg in SEGMENTS])
+        rates = np.linalg.norm(np.where(np.isfinite(w), w, 0.0), axis=1)
+        ev = self._donning.push(step.t_s, rates, step.acc, present)
+        if ev == "doffed":
+            log.warning("all IMUs at rest for %.0f s (at %.1f s): sensors off the body?", ro.doff_min_s,
+                        step.t_s)
+            self._set_recal_flags(step.t_s)
+        elif ev == "donned":
+            log.warning("movement again at %.1f s after the sensors were at rest: new donning; the "
+                        "mountings are checked on the next %.0f s of movement", step.t_s, ro.buffer_s)
+            self._pending, self._suspects, self._attempts = "donning", frozenset(SEGMENTS), 0
+            self._rbuf.clear()
+            self._buffer_from = step.t_s + ro.don_skip_s
+            self._set_recal_flags(step.t_s)
+        buf = self._rbuf
+        if step.t_s < self._buffer_from:
+            return []
+        buf.push(step.t_s, np.where(np.isfinite(step.acc), step.acc, 0.0), np.where(np.isfinite(w), w, 0.0),
+                 step.R_fused, ~present, step.gyr_bias)
+        if self._settle and min(self._settle.values()) <= step.t_s:
+            self._set_recal_flags(step.t_s)
+        if self._donning.off or not buf.full or buf.moving_fraction() < ro.min_moving_fraction:
+            return []
+        due = (self._pending is not None or self._ref_ident is None
+               or (ro.slip_check_s > 0 and step.t_s - self._last_check_t >= ro.slip_check_s))
+        if not due:
+            return []
+        return self._check_mounting(step)
+
+    def _set_recal_flags(self, t_s: float) -> None:
+        """Columns flagged not observable: all while the sensors are off or a donning is being checked,
+        the joints of suspected IMUs while a slip is confirmed, of re-calibrated IMUs while they settle."""
+        self._settle = {seg: t for seg, t in self._settle.items() if t > t_s}
+        cols = np.zeros(18, dtype=bool)
+        segs = set(self._settle)
+        if self._donning.off:
+            segs = set(SEGMENTS)
+        if self._pending is not None:
+            segs |= set(self._suspects)
+        for seg in segs:
+            cols[_COLUMNS_OF[seg]] = True
+        self._recal_cols = cols
+
+    def _check_mounting(self, step: GridStep) -> list[JointAngles]:
+        """Re-identify on the buffer and compare with the reference identification (module docstring
+        of estimator/recalibration.py); a suspected slip is confirmed on a fresh buffer first."""
+        ro = self.opts.recal
+        self._last_check_t = step.t_s
+        self.mounting_checks += 1
+        try:
+            idf = recal.identify(self._rbuf, exclude=self._absent_at_start)
+        except (ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
+            log.warning("mounting check at %.1f s failed (%s); retried on the next buffer", step.t_s, exc)
+            self._rbuf.clear()
+            return []
+        self.check_cpu_s += idf.cpu_s
+        if self._ref_ident is None:
+            self._ref_ident = idf
+            log.info("mounting reference identified at %.1f s (%.2f s CPU)", step.t_s, idf.cpu_s)
+            return []
+        ref = self._ref_ident
+        segs = [s for s in SEGMENTS if s not in ref.absent]
+        cmp = recal.compare_mountings(ref.vectors, ref.axes, ref.pelvis_up, idf, ro, segs, ref.quality)
+        log.debug("mounting check at %.1f s (%s, %.2f s CPU): angles %s, inconclusive %s", step.t_s,
+                  self._pending or "periodic", idf.cpu_s, {s: round(a, 1) for s, a in cmp.angle_deg.items()},
+                  sorted(cmp.inconclusive))
+        pending = self._pending
+        if pending is None:
+            if cmp.changed:
+                log.warning("%s: mounting may have changed (%s); confirming on the next %.0f s of movement",
+                            ", ".join(sorted(cmp.changed)), self._describe(cmp, cmp.changed), ro.buffer_s)
+                self._pending, self._suspects, self._attempts = "slip", cmp.changed, 0
+                self._rbuf.clear()
+                self._set_recal_flags(step.t_s)
+            elif not cmp.inconclusive and recal.quality_score(idf.quality) < recal.quality_score(ref.quality):
+                self._ref_ident = idf  # a cleaner identification of the same mountings
+            return []
+        self._attempts += 1
+        if pending == "slip":
+            changed = cmp.changed
+            unsure = self._suspects & cmp.inconclusive
+        else:  # a donning: every IMU may have moved
+            changed = cmp.changed
+            unsure = cmp.inconclusive
+        if unsure and self._attempts < ro.max_attempts:
+            log.info("%s check at %.1f s inconclusive for %s (movement the model does not fit); retrying",
+                     pending, step.t_s, ", ".join(sorted(unsure)))
+            self._rbuf.clear()
+            return []
+        self._pending, self._suspects = None, frozenset()
+        if pending == "donning" and changed:
+            # a donning re-straps the whole body: an IMU the checks could not decide on is taken as moved
+            changed = changed | cmp.inconclusive
+        if not changed:
+            log.info("%s check at %.1f s: mountings unchanged", pending, step.t_s)
+            self._set_recal_flags(step.t_s)
+            return []
+        return self._recalibrate(step, idf, changed, pending, cmp)
+
+    @staticmethod
+    def _describe(cmp: recal.MountingComparison, segs) -> str:
+        return ", ".join(f"{s} {cmp.angle_deg[s]:.1f} deg/{100 * cmp.shift_m[s]:.1f} cm"
+                         for s in SEGMENTS if s in segs)
+
+    def _recalibrate(self, step: GridStep, idf: recal.Identified, changed: frozenset[str], reason: str,
+                     cmp: recal.MountingComparison) -> list[JointAngles]:
+        """Replace the statics of the IMUs in ``changed`` by the re-identified ones and restart."""
+        ro = self.opts.recal
+        names_v = [n for seg in changed for n in recal.SEGMENT_VECTORS[seg]]
+        names_a = [n for seg in changed for n in recal.SEGMENT_AXES[seg] if n in self._statics.axes]
+        log.warning("%s: mounting changed (%s, %s); re-calibrated from the last %.0f s of movement at %.1f s",
+                    ", ".join(s for s in SEGMENTS if s in changed), reason, self._describe(cmp, changed),
+                    ro.buffer_s, step.t_s)
+        out = self._restart(step)  # the old window is emitted with the old statics
+        st = self._statics
+        for n in names_v:
+            st.vectors[n] = np.asarray(idf.vectors[n], float).copy()
+        for n in names_a:
+            st.axes[n] = np.asarray(idf.axes[n], float).copy()
+        if "pelvis" in changed:
+            st.pelvis_up = np.asarray(idf.pelvis_up, float).copy()
+            self._pelvis_recalibrated = True
+        for seg in changed:
+            if seg.startswith("foot") and seg in idf.foot_M:
+                self._foot_M[seg] = idf.foot_M[seg].copy()
+        # biases: while the sensors were off the body (or slipping) the smoother explained the broken
+        # joint constraints partly by them; restart them as the warm-up does (gyro: the fusion's
+        # estimate over the buffer; accelerometer: zero)
+        for seg in (SEGMENTS if reason == "donning" else changed):
+            i = _SEG_INDEX[seg]
+            if idf.gyr_bias is not None:
+                self._bias[i] = idf.gyr_bias[i]
+            self._acc_bias[i] = 0.0
+            st.gyr_bias[seg] = self._bias[i].copy()
+            st.acc_bias[seg] = self._acc_bias[i].copy()
+        # new heading corrections of the moved IMUs: the re-identification aligned them to the pelvis'
+        # fused frame; the smoother's pelvis is D_pelvis times that
+        D = self._D_init.copy()
+        for seg in changed - {"pelvis"}:
+            i = _SEG_INDEX[seg]
+            D[i] = _project_so3(D[0] @ idf.R_end[i] @ idf.R_fused_end[i].T)
+        self._D_init = D
+        self._D_live = D.copy()
+        self._R_last = D @ idf.R_fused_end  # (the pelvis axis sign cue of _update_M reads it)
+        p = self._priors
+        vs = dict(p.vector_sigma)
+        axs = dict(p.axis_sigma)
+        vs.update({n: ro.prior_vector_sigma_m for n in names_v})
+        axs.update({n: ro.prior_axis_sigma_rad for n in names_a})
+        self._priors = StaticPriors(dict(st.vectors), dict(st.axes), vs, axs)
+        # the moved IMUs start from the re-identification's alignment (a few degrees off): looser
+        # anchor priors than the others' (see _add_anchor)
+        self._anchor_loose = frozenset(changed - {"pelvis"})
+        self._update_M()
+        if self.state == CalibrationState.CALIBRATED:
+            self._calibrated_names = set(st.vectors) | set(st.axes)
+        self._calibrated_names -= set(names_v) | set(names_a)
+        self.state = CalibrationState.PROVISIONAL
+        self._recalibrated = True
+        self._stream_t0 = step.t_s
+        if changed & {"pelvis", "thigh_r", "thigh_l"}:  # its window would mix two mountings
+            triggers = self.drift.triggers
+            self.drift = HipDriftDetector(self.opts.hip_drift_window_s, self.opts.hip_drift_threshold_deg_s)
+            self.drift.triggers = triggers
+        self._ref_ident = idf
+        self.recalibrations += 1
+        self.last_recalibration = {
+            "t_s": round(step.t_s, 3), "reason": reason, "segments": [s for s in SEGMENTS if s in changed],
+            "angle_deg": {s: round(cmp.angle_deg[s], 2) for s in SEGMENTS if s in changed},
+            "shift_m": {s: round(cmp.shift_m[s], 4) for s in SEGMENTS if s in changed}}
+        for seg in changed:
+            self._settle[seg] = step.t_s + ro.settle_s
+        self._set_recal_flags(step.t_s)
+        return out
 
     def _update_M(self) -> None:
         st = self._statics
@@ -649,7 +871,8 @@ class StreamingEstimator:
         calibration whose pelvis IMU barely rotated says so (``pelvis_right`` set); otherwise the
         hip-centre line is used unless it is far from the hip axis (the same rule as the offline solve).
         """
-        if self.known is None or getattr(self.known, "pelvis_right", None) is not None:
+        if (self.known is None or self._pelvis_recalibrated
+                or getattr(self.known, "pelvis_right", None) is not None):
             return True
         line = np.asarray(st.vectors["pelvis>hip_r"], float) - np.asarray(st.vectors["pelvis>hip_l"], float)
         k = np.asarray(st.axes["hip@pelvis"], float)
@@ -659,6 +882,8 @@ class StreamingEstimator:
     # ----------------------------------------------------------------------------- streaming
     def _stream(self, step: GridStep) -> list[JointAngles]:
         out: list[JointAngles] = []
+        if self.opts.recal.enabled and not self._warm_D:
+            out += self._watch_mounting(step)
         self._steps.append(step)
         idx = self._step_count
         self._step_count += 1
@@ -817,9 +1042,10 @@ class StreamingEstimator:
             self._quality(kf)
             self._observable = self._observability()
             self._refresh_statics()
-            if (self.state == CalibrationState.PROVISIONAL and self.known is None
+            if (self.state == CalibrationState.PROVISIONAL and (self.known is None or self._recalibrated)
                     and step.t_s - self._stream_t0 >= self.opts.converge_s):
                 self.state = CalibrationState.CALIBRATED
+                self._calibrated_names = set()
                 log.info("self-calibration converged at %.1f s", step.t_s)
         if step.t_s - self._anchor_t >= self.opts.reanchor_s:
             out += self._restart(step)
@@ -904,8 +1130,15 @@ class StreamingEstimator:
         if k == 0 and "pelvis" in known:
             add_gauge(graph, values.atPose3(K.pose("pelvis", k)), o.model)
             known.remove("pelvis")
+        loose = [seg for seg in known if seg in self._anchor_loose]
+        known = [seg for seg in known if seg not in self._anchor_loose]
+        self._anchor_loose = frozenset()
         self._pose_priors(graph, values, k, known, o.pose_prior_tilt_sigma, o.pose_prior_heading_sigma,
                           o.pose_prior_position_sigma)
+        ro = o.recal
+        self._pose_priors(graph, values, k, loose, ro.anchor_tilt_sigma_rad, ro.anchor_heading_sigma_rad,
+                          o.entry_position_sigma, pelvis_gauge=False)
+        known += loose
         for seg in known:
             i = _SEG_INDEX[seg]
             graph.add(gtsam.PriorFactorVector(K.vel(seg, k), np.asarray(v0[i], float),
@@ -941,8 +1174,13 @@ class StreamingEstimator:
             vs, ax = nz.vector_prior_sigma * 0.5, nz.axis_prior_sigma * 0.5
         else:
             vs, ax = nz.vector_prior_sigma_calibrated, nz.axis_prior_sigma_calibrated
-        self._priors = StaticPriors(dict(st.vectors), dict(st.axes), {n: vs for n in st.vectors},
-                                    {n: ax for n in st.axes})
+        vsig, asig = {n: vs for n in st.vectors}, {n: ax for n in st.axes}
+        if self.state == CalibrationState.PROVISIONAL and self._calibrated_names:
+            # after a re-calibration only the re-identified statics are provisional
+            cal = self._calibrated_names
+            vsig.update({n: nz.vector_prior_sigma_calibrated for n in st.vectors if n in cal})
+            asig.update({n: nz.axis_prior_sigma_calibrated for n in st.axes if n in cal})
+        self._priors = StaticPriors(dict(st.vectors), dict(st.axes), vsig, asig)
         # emit everything up to the newest keyframe as refined: the old window ends here
         out_kfs = list(self._kfs)
         out: list[JointAngles] = []

@@ -176,19 +176,72 @@ def segment_kinematics(
     return out
 
 
+@dataclass(frozen=True)
+class Slip:
+    """A sensor slipping on its segment: from ``t_s`` for ``duration_s`` the IMU turns by
+    ``angle_rad`` about the segment's long (z, superior) axis through the segment origin, carried
+    around the limb (position and orientation), as a strap sliding round a thigh or shank does.
+    The profile is a smootherstep (zero rate and acceleration at both ends); the mounting stays at
+    the new place afterwards. Truth ``imu_to_joint_m`` / ``hinge_axis`` keep the original mounting.
+    """
+
+    segment: str
+    t_s: float
+    angle_rad: float
+    duration_s: float = 0.5
+
+    def profile(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Angle (rad), rate (rad/s) and angular acceleration (rad/s²) of the slip at ``t_s``."""
+        d = max(float(self.duration_s), 1e-3)
+        x = np.clip((np.asarray(t_s, float) - self.t_s) / d, 0.0, 1.0)
+        inside = (x > 0.0) & (x < 1.0)
+        ang = self.angle_rad * x ** 3 * (x * (6.0 * x - 15.0) + 10.0)
+        rate = np.where(inside, self.angle_rad * 30.0 * x ** 2 * (x - 1.0) ** 2 / d, 0.0)
+        acc = np.where(inside, self.angle_rad * 60.0 * x * (x - 1.0) * (2.0 * x - 1.0) / d ** 2, 0.0)
+        return ang, rate, acc
+
+
 def imu_kinematics(
     motion: Motion, subject: Subject, segment: str, t_s: np.ndarray, soft_tissue: bool = True,
+    slips: tuple[Slip, ...] = (),
 ) -> tuple[Motion3, np.ndarray, np.ndarray]:
-    """IMU orientation (with rates), position (nav, m) and acceleration (nav, m/s²) at ``t_s``."""
+    """IMU orientation (with rates), position (nav, m) and acceleration (nav, m/s²) at ``t_s``.
+
+    ``slips``: the :class:`Slip` events of this segment (others are ignored).
+    """
     c = [motion.channels(t_s, d) for d in range(3)]
     kin = segment_kinematics(motion, subject, t_s, (segment,), tuple(c))[segment]
     mount = subject.mounts[segment]
     base = Motion.index(f"{segment}:rx")
     soft = [x[:, base:base + 6] * (1.0 if soft_tissue else 0.0) for x in c]
     st = chain(*(elementary(k, soft[0][:, k], soft[1][:, k], soft[2][:, k]) for k in range(3)))
-    rot = chain(kin.rot, constant(mount.R, len(t_s)), st)
-    pos, _, acc = point_on_body(kin.p, kin.v, kin.acc, kin.rot, mount.offset_m + soft[0][:, 3:],
-                                soft[1][:, 3:], soft[2][:, 3:])
+    mine = [s for s in slips if s.segment == segment]
+    if not mine:
+        rot = chain(kin.rot, constant(mount.R, len(t_s)), st)
+        pos, _, acc = point_on_body(kin.p, kin.v, kin.acc, kin.rot, mount.offset_m + soft[0][:, 3:],
+                                    soft[1][:, 3:], soft[2][:, 3:])
+        return rot, pos, acc
+    n = len(t_s)
+    ang, rate, accel = np.zeros(n), np.zeros(n), np.zeros(n)
+    for s in mine:
+        a, r, q = s.profile(t_s)
+        ang, rate, accel = ang + a, rate + r, accel + q
+    turn = elementary(2, ang, rate, accel)  # segment frame -> slipped frame, about segment z
+    rot = chain(kin.rot, turn, constant(mount.R, n), st)
+    # offset in the segment frame: Rz(θ) p, with p the (soft-tissue moving) mounting point
+    p, dp, ddp = mount.offset_m + soft[0][:, 3:], soft[1][:, 3:], soft[2][:, 3:]
+    Rz = turn.R
+    cz, sz = np.cos(ang), np.sin(ang)
+    dRz = np.zeros((n, 3, 3))  # dRz/dθ
+    dRz[:, 0, 0], dRz[:, 0, 1], dRz[:, 1, 0], dRz[:, 1, 1] = -sz, -cz, cz, -sz
+    ddRz = np.zeros((n, 3, 3))  # d²Rz/dθ²
+    ddRz[:, 0, 0], ddRz[:, 0, 1], ddRz[:, 1, 0], ddRz[:, 1, 1] = -cz, sz, -sz, -cz
+    mv = lambda R, v: np.einsum("nij,nj->ni", R, v)  # noqa: E731
+    d = mv(Rz, p)
+    dd = rate[:, None] * mv(dRz, p) + mv(Rz, dp)
+    ddd = ((rate ** 2)[:, None] * mv(ddRz, p) + accel[:, None] * mv(dRz, p)
+           + 2.0 * rate[:, None] * mv(dRz, dp) + mv(Rz, ddp))
+    pos, _, acc = point_on_body(kin.p, kin.v, kin.acc, kin.rot, d, dd, ddd)
     return rot, pos, acc
 
 
@@ -201,12 +254,13 @@ def _blocks(n: int) -> list[slice]:
 
 def _imu_signals(
     motion: Motion, subject: Subject, segment: str, t_s: np.ndarray, soft_tissue: bool,
+    slips: tuple[Slip, ...] = (),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """IMU orientation (N, 3, 3), position (N, 3) m, true specific force and angular rate, in blocks."""
     n = len(t_s)
     R, pos, f, w = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     for sl in _blocks(n):
-        rot, p, acc = imu_kinematics(motion, subject, segment, t_s[sl], soft_tissue)
+        rot, p, acc = imu_kinematics(motion, subject, segment, t_s[sl], soft_tissue, slips)
         R[sl], pos[sl], f[sl], w[sl] = rot.R, p, specific_force(rot.R, acc), rot.w
     return R, pos, f, w
 
@@ -257,6 +311,8 @@ def simulate(
     protocol: str = "xbus",
     spec: SensorSpec | None = None,
     progress: Callable[[float, str], None] | None = None,
+    mounting_seed: int | None = None,
+    slips: tuple[Slip, ...] = (),
 ) -> SimResult:
     """Simulate seven IMUs on a random subject performing ``kind`` for ``duration_s`` seconds.
 
@@ -273,6 +329,10 @@ def simulate(
             it decides the clock model, so pass the protocol you will write.
         spec: sensor error magnitudes (default :class:`SensorSpec`).
         progress: optional callback(fraction 0..1, label) for long runs.
+        mounting_seed: re-draw only the IMU mountings (same anthropometry and, for the same
+            ``seed``, the same motion): the subject strapped on the sensors again. None: the
+            mountings of ``subject_seed``.
+        slips: :class:`Slip` events (a sensor turning about its segment during the recording).
 
     Returns:
         :class:`SimResult`; deterministic for given arguments.
@@ -284,7 +344,7 @@ def simulate(
     spec = spec or SensorSpec()
     subject_seed = seed if subject_seed is None else int(subject_seed)
     report = progress or (lambda f, label: None)
-    subject = random_subject(subject_seed)
+    subject = random_subject(subject_seed, mounting_seed)
     report(0.0, "motion")
     motion = make_motion(kind, duration_s, subject, np.random.default_rng(_seq(seed, subject_seed, 1)))
     clock_rng = np.random.default_rng(_seq(seed, subject_seed, 2))
@@ -305,7 +365,7 @@ def simulate(
         t = clk.pelvis_time(t_dev)
         keep = t < truth_t[-1] + 0.5 / rate_hz
         n, t_dev, t = n[keep], t_dev[keep], t[keep]
-        R_imu, pos, f_true, w_true = _imu_signals(motion, subject, seg, t, soft_tissue)
+        R_imu, pos, f_true, w_true = _imu_signals(motion, subject, seg, t, soft_tissue, tuple(slips))
         err = draw_errors(np.random.default_rng(_seq(seed, subject_seed, 3, i)), spec, rate_hz, noise)
         acc, gyr, b_a, b_g, clip = measure(np.random.default_rng(_seq(seed, subject_seed, 4, i)),
                                            err, spec, t, f_true, w_true)
@@ -340,5 +400,5 @@ def simulate(
                      soft_tissue, subject, motion, segments, truth, clocks, errors, spec)
 
 
-__all__ = ["PROTOCOLS", "SegmentData", "SimResult", "SimulationError", "Truth", "imu_kinematics",
+__all__ = ["PROTOCOLS", "SegmentData", "SimResult", "SimulationError", "Slip", "Truth", "imu_kinematics",
            "segment_kinematics", "simulate"]

@@ -107,12 +107,15 @@ def _tilted(normal: np.ndarray, rng: np.random.Generator, max_tilt_rad: float) -
     return _unit(np.cos(tilt) * n + np.sin(tilt) * (np.cos(phi) * u + np.sin(phi) * w))
 
 
-def random_subject(subject_seed: int) -> Subject:
+def random_subject(subject_seed: int, mounting_seed: int | None = None) -> Subject:
     """Draw a plausible adult and seven IMU mountings, deterministic per ``subject_seed``.
 
     Thigh and shank IMUs sit anywhere from lateral to anterior on the segment (a random angle
     around the limb), the pelvis IMU on the sacrum, the foot IMU on the dorsum; each is spun by a
     uniform random angle about its skin normal and the normal is tilted by up to 12 degrees.
+
+    ``mounting_seed`` re-draws only the mountings (same anthropometry): the same subject putting
+    the sensors on again another day. None keeps the mountings drawn with ``subject_seed``.
     """
     rng = np.random.default_rng(np.random.SeedSequence([int(subject_seed), 0x5B1EC7]))
     height = rng.uniform(1.55, 1.95)
@@ -121,8 +124,15 @@ def random_subject(subject_seed: int) -> Subject:
     hip_half = rng.uniform(0.075, 0.095) * height / 1.75
     ankle_height = 0.039 * height * rng.uniform(0.95, 1.05)
     tilt = np.radians(rng.uniform(2.0, 14.0))
-    max_tilt = np.radians(12.0)
+    if mounting_seed is not None:
+        rng = np.random.default_rng(np.random.SeedSequence([int(mounting_seed), 0x5B1EC7, 0xD0]))
+    mounts = _draw_mounts(rng, thigh, shank)
+    return Subject(int(subject_seed), height, thigh, shank, hip_half, ankle_height, tilt, mounts)
 
+
+def _draw_mounts(rng: np.random.Generator, thigh: float, shank: float) -> dict[str, Mount]:
+    """The seven mountings (see :func:`random_subject`), segment lengths in m."""
+    max_tilt = np.radians(12.0)
     mounts: dict[str, Mount] = {}
     # Pelvis: sacrum, behind and a little above the hip-centre line, normal pointing posterior.
     normal = _tilted(np.array([0.0, -1.0, 0.25]), rng, max_tilt)
@@ -143,5 +153,4 @@ def random_subject(subject_seed: int) -> Subject:
         normal = _tilted(np.array([0.0, rng.uniform(0.25, 0.5), 1.0]), rng, np.radians(6.0))
         offset = np.array([rng.uniform(-0.02, 0.02), rng.uniform(0.04, 0.08), -rng.uniform(0.02, 0.04)])
         mounts[f"foot_{side}"] = Mount(offset, _frame_about_normal(normal, rng.uniform(0, 2 * np.pi)))
-    mounts = {seg: mounts[seg] for seg in SEGMENTS}
-    return Subject(int(subject_seed), height, thigh, shank, hip_half, ankle_height, tilt, mounts)
+    return {seg: mounts[seg] for seg in SEGMENTS}
