@@ -765,6 +765,11 @@ class StreamingEstimator:
         if pending == "donning" and changed:
             # a donning re-straps the whole body: an IMU the checks could not decide on is taken as moved
             changed = changed | cmp.inconclusive
+        if not changed and unsure:
+            log.warning("%s check at %.1f s still inconclusive for %s after %d buffers; statics kept",
+                        pending, step.t_s, ", ".join(sorted(unsure)), self._attempts)
+            self._set_recal_flags(step.t_s)
+            return []
         if not changed:
             log.info("%s check at %.1f s: mountings unchanged", pending, step.t_s)
             self._set_recal_flags(step.t_s)
