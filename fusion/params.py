@@ -34,8 +34,10 @@ class FusionParams:
         acc_lp_tau_s: time constant of the nav-frame low-pass of ``R(q) a`` that forms the gravity
             measurement, s; its state turns with every attitude correction. Linear accelerations
             average out over it (velocity stays bounded). 0 uses the plain mean over each update period.
-            Defaults chosen on the simulator and BROAD together (inclination RMSE against VQF, see
-            ``python -m kinestream.bench fusion``).
+            3 s: a 2 s low-pass lowers the filter's own inclination error on the simulator and most
+            BROAD trials, but the body model downstream is worse with it (streaming self-calibration,
+            relative RMSE on s01/s02 treadmill: hip rotation 4.7/4.3° at 3 s vs 7.9/8.2° at 2 s,
+            ankle 0.64/0.87 vs 0.72/1.12°), so the default serves the joint angles.
         acc_motion_gain: weight of the motion term of the gravity-direction noise (0 switches it off).
             The low-pass of ``R(q) a`` errs by about ``u / acc_lp_tau_s`` (divided by g), ``u`` being the
             horizontal velocity swing (a leaky integral, time constant ``acc_lp_tau_s``, of ``R(q) a``
@@ -84,7 +86,7 @@ class FusionParams:
     bias_walk_rest_rad_s2: float = 2e-5
     acc_dir_std: float = 0.05
     acc_dir_std_rest: float = 0.02
-    acc_lp_tau_s: float = 2.0
+    acc_lp_tau_s: float = 3.0
     acc_motion_gain: float = 1.0
     acc_motion_tau_s: float = 1.0
     acc_motion_cap: float = 8.0
