@@ -79,6 +79,10 @@ class RecalibrationOptions:
         anchor_tilt_sigma_rad / anchor_heading_sigma_rad: pose priors of the re-calibrated IMUs at
             the smoother's restart, around the re-identification's alignment (nav frame), rad.
         settle_s: after a re-calibration the affected joints are flagged not observable this long.
+        check_delay_s: a check's re-identification runs on a background thread over a copy of the
+            buffer and its result is applied this much data time after the buffer was taken (waiting
+            for the thread only if it is not done by then): the live output never stalls on it, and a
+            replay gives the same result however fast it runs, s.
     """
 
     enabled: bool = True
@@ -104,6 +108,7 @@ class RecalibrationOptions:
     anchor_tilt_sigma_rad: float = 0.05
     anchor_heading_sigma_rad: float = 0.1
     settle_s: float = 10.0
+    check_delay_s: float = 15.0
 
 
 class DonningDetector:
@@ -293,7 +298,7 @@ def identify(buf: StepBuffer, exclude: frozenset[str] = frozenset()) -> Identifi
     ``exclude``: segments treated as absent (e.g. absent since the start). Segments missing more than
     10 % of the buffer are absent too.
     """
-    c0 = time.process_time()
+    c0 = time.thread_time()
     t, acc, gyr, R, missing = buf.arrays()
     absent = set(exclude)
     A, G, RF = {}, {}, {}
@@ -319,7 +324,7 @@ def identify(buf: StepBuffer, exclude: frozenset[str] = frozenset()) -> Identifi
     R_end = np.stack([bi.R[seg][-1] for seg in SEGMENTS])
     return Identified({k: np.asarray(v, float) for k, v in bi.vectors.items()},
                       {k: np.asarray(v, float) for k, v in bi.axes.items()}, up, foot, R_end,
-                      R[-1].copy(), absent_f, time.process_time() - c0, buf.median_bias(),
+                      R[-1].copy(), absent_f, time.thread_time() - c0, buf.median_bias(),
                       {k: (float(j.rms_m_s2), float(j.axis_ratio)) for k, j in bi.joints.items()})
 
 

@@ -52,8 +52,11 @@ identified (paper §2). Everything is False before the first calibration.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
+import copy
 import logging
 import math
+import threading
 from dataclasses import dataclass, field
 
 import gtsam
@@ -437,6 +440,7 @@ class StreamingEstimator:
         self._anchor_loose: frozenset[str] = frozenset()  # re-calibrated IMUs at the next anchor
         self._buffer_from = -math.inf  # grid time from which steps enter the re-identification buffer
         self._last_check_t = -math.inf
+        self._check: tuple[float, concurrent.futures.Future] | None = None  # (data time taken, result)
         self._settle: dict[str, float] = {}  # segment -> time its joints are observable again
         self._recal_cols = np.zeros(18, dtype=bool)  # flagged not observable by the above
         self._recalibrated = False
@@ -679,7 +683,9 @@ class StreamingEstimator:
             log.warning("all IMUs at rest for %.0f s (at %.1f s): sensors off the body?", ro.doff_min_s,
                         step.t_s)
             self._set_recal_flags(step.t_s)
-        elif ev == "donned":
+        if ev is not None:
+            self._check = None  # a check of the buffer before the sensors came off means nothing now
+        if ev == "donned":
             log.warning("movement again at %.1f s after the sensors were at rest: new donning; the "
                         "mountings are checked on the next %.0f s of movement", step.t_s, ro.buffer_s)
             self._pending, self._suspects, self._attempts = "donning", frozenset(SEGMENTS), 0
@@ -693,13 +699,22 @@ class StreamingEstimator:
                  step.R_fused, ~present, step.gyr_bias)
         if self._settle and min(self._settle.values()) <= step.t_s:
             self._set_recal_flags(step.t_s)
+        if self._check is not None:
+            t_taken, result = self._check
+            if step.t_s - t_taken < ro.check_delay_s:
+                return []
+            self._check = None
+            return self._check_mounting(step, result)
         if self._donning.off or not buf.full or buf.moving_fraction() < ro.min_moving_fraction:
             return []
         due = (self._pending is not None or self._ref_ident is None
                or (ro.slip_check_s > 0 and step.t_s - self._last_check_t >= ro.slip_check_s))
-        if not due:
-            return []
-        return self._check_mounting(step)
+        if due:
+            self._last_check_t = step.t_s
+            self.mounting_checks += 1
+            snapshot = copy.deepcopy(buf)  # the buffer keeps filling while the thread works
+            self._check = (step.t_s, _in_background(recal.identify, snapshot, self._absent_at_start))
+        return []
 
     def _set_recal_flags(self, t_s: float) -> None:
         """Columns flagged not observable: all while the sensors are off or a donning is being checked,
@@ -715,14 +730,13 @@ class StreamingEstimator:
             cols[_COLUMNS_OF[seg]] = True
         self._recal_cols = cols
 
-    def _check_mounting(self, step: GridStep) -> list[JointAngles]:
-        """Re-identify on the buffer and compare with the reference identification (module docstring
-        of estimator/recalibration.py); a suspected slip is confirmed on a fresh buffer first."""
+    def _check_mounting(self, step: GridStep, result: concurrent.futures.Future) -> list[JointAngles]:
+        """Compare a buffer's re-identification (``result``, from the background thread) with the
+        reference identification (module docstring of estimator/recalibration.py); a suspected slip
+        is confirmed on a fresh buffer first."""
         ro = self.opts.recal
-        self._last_check_t = step.t_s
-        self.mounting_checks += 1
         try:
-            idf = recal.identify(self._rbuf, exclude=self._absent_at_start)
+            idf = result.result()
         except (ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
             log.warning("mounting check at %.1f s failed (%s); retried on the next buffer", step.t_s, exc)
             self._rbuf.clear()
@@ -1309,6 +1323,20 @@ class StreamingEstimator:
         a = angles_deg(D @ Rf, self._M)
         return [self._publishable(float(t[i]), a[i], self._std_deg.copy(), steps[i].missing, "refined")
                 for i in range(len(steps))]
+
+
+def _in_background(fn, *args) -> concurrent.futures.Future:
+    """``fn(*args)`` on a daemon thread (it never holds up the process's exit); its future."""
+    fut: concurrent.futures.Future = concurrent.futures.Future()
+
+    def work() -> None:
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as exc:  # handed to the caller through the future
+            fut.set_exception(exc)
+
+    threading.Thread(target=work, name="mounting-check", daemon=True).start()
+    return fut
 
 
 def _bridge(t: np.ndarray, x: np.ndarray, valid: np.ndarray) -> np.ndarray:

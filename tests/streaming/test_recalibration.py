@@ -326,7 +326,9 @@ def test_slipped_thigh_sensor_is_recalibrated_alone():
     from kinestream.sources import ArraySource
 
     t_slip = 60.0
-    res = simulate("treadmill", 150.0, seed=3, slips=(Slip("thigh_r", t_slip, math.radians(25.0)),))
+    # suspected at the check after the slip, confirmed on the next buffer; each result is applied
+    # check_delay_s (15 s) after its buffer was taken
+    res = simulate("treadmill", 180.0, seed=3, slips=(Slip("thigh_r", t_slip, math.radians(25.0)),))
     opts = StreamingOptions(recal=RecalibrationOptions(slip_check_s=30.0))
     est, pl, t, A, obs = _run(ArraySource(to_recording(res)), opts)
     h = est.recalibration_health()
