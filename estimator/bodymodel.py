@@ -113,19 +113,10 @@ def add_keyframe_factors(graph: gtsam.NonlinearFactorGraph, k: int, gyr_k: dict[
     for seg in SEGMENTS:
         if seg in gyr_k:
             graph.add(angvel_factor(K.angvel(seg, k), K.bias(seg), gyr_k[seg], n_w))
-    for side in ("r", "l"):
-        for joint, (p, d) in JOINT_SEGMENTS.items():
-            pseg = "pelvis" if p == "pelvis" else f"{p}_{side}"
-            dseg = f"{d}_{side}"
-            if pseg not in gyr_k or dseg not in gyr_k:
-                continue
-            vp, vd = K.joint_vectors(joint, side)
-            graph.add(joint_centre_factor(K.pose(pseg, k), K.pose(dseg, k), K.vector(vp), K.vector(vd), n_j))
-            if joint == "hip" and not opts.hip_hinge or joint == "ankle" and not opts.ankle_hinge:
-                continue
-            ap, ad = K.joint_axes(joint, side)
-            graph.add(hinge_factor(K.pose(pseg, k), K.angvel(pseg, k), K.pose(dseg, k), K.angvel(dseg, k),
-                                   K.axis(ap), K.axis(ad), n_h[joint]))
+    for joint, centre, hinge in _joint_keys(k, opts, gyr_k):
+        graph.add(joint_centre_factor(*centre, n_j))
+        if hinge is not None:
+            graph.add(hinge_factor(*hinge, n_h[joint]))
 
 
 def _joint_keys(k: int, opts: ModelOptions, present):

@@ -83,3 +83,37 @@ def test_angvels_factor_matches_singles():
     merged = factors_keyframe.angvels_factor(items, 1.0)
     singles = [factors_angvel.angvel_factor(W[i], Bk[i], meas[i], unit(3)) for i in range(4)]
     _compare(merged, singles, v)
+
+
+def test_keyframe_builders_merged_and_single_agree_also_with_a_segment_missing():
+    """add_keyframe_factors gives the same total error with and without merging, and a segment left
+    out of ``gyr_k`` takes its angular-velocity factor and its joints' factors with it."""
+    from kinestream.conventions import SEGMENTS
+    from kinestream.estimator import keys as K
+    from kinestream.estimator.bodymodel import ModelOptions, add_keyframe_factors
+
+    rng = np.random.default_rng(3)
+    v = gtsam.Values()
+    for seg in SEGMENTS:
+        v.insert(K.pose(seg, 0), gtsam.Pose3(gtsam.Rot3(Rotation.random(random_state=rng).as_matrix()),
+                                             rng.normal(size=3) * 0.3))
+        v.insert(K.angvel(seg, 0), rng.normal(size=3))
+        v.insert(K.bias(seg), gtsam.imuBias.ConstantBias(rng.normal(size=3) * 0.1, rng.normal(size=3) * 0.01))
+    for name in K.VECTORS:
+        v.insert(K.vector(name), rng.normal(size=3) * 0.2)
+    for name in K.AXES:
+        v.insert(K.axis(name), gtsam.Unit3(rng.normal(size=3)))
+    gyr = {seg: rng.normal(size=3) for seg in SEGMENTS}
+    errors = {}
+    for merged in (True, False):
+        for drop in (None, "shank_l"):
+            g = gtsam.NonlinearFactorGraph()
+            gyr_k = {s: w for s, w in gyr.items() if s != drop}
+            add_keyframe_factors(g, 0, gyr_k, ModelOptions(merged=merged))
+            errors[merged, drop] = g.error(v)
+            if drop:
+                keys = {key for i in range(g.size()) for key in g.at(i).keys()}
+                assert K.pose(drop, 0) not in keys and K.angvel(drop, 0) not in keys
+    assert np.isclose(errors[True, None], errors[False, None], rtol=1e-9)
+    assert np.isclose(errors[True, "shank_l"], errors[False, "shank_l"], rtol=1e-9)
+    assert errors[True, "shank_l"] < errors[True, None]  # the left knee and ankle terms are gone
