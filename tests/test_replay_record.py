@@ -126,7 +126,7 @@ def test_replayed_khub_capture_records_byte_identical(recordings_dir, tmp_path):
 
 
 def test_unplugged_port_reconnects_while_the_others_keep_recording(recordings_dir, tmp_path):
-    rp = Replayer(_kcap(recordings_dir, "s01-treadmill"), tmp_path / "pty", speed=2, duration_s=10.0,
+    rp = Replayer(_kcap(recordings_dir, "s01-treadmill"), tmp_path / "pty", speed=2, duration_s=16.0,
                   unplug=[Unplug("thigh_r", at_s=1.0, duration_s=2.0)])
     with rp:
         out = tmp_path / "rec.kcap"

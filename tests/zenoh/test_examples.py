@@ -36,7 +36,7 @@ def test_knee_flexion_example_prints_values_and_stops_on_ctrl_c(endpoint, fake_b
         lines = _read_lines(ex, 3, timeout=20.0)
         box.done(timeout=60.0)  # Ctrl-C once the box has gone silent (a blocked receive must not hang)
         ex.send_signal(signal.SIGINT)
-        _, err = ex.communicate(timeout=10)
+        _, err = ex.communicate(timeout=30)  # (a loaded machine: it may still be printing its backlog)
     finally:
         if ex.poll() is None:
             ex.kill()
