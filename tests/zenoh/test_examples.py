@@ -30,13 +30,16 @@ def _read_lines(proc: subprocess.Popen, n: int, timeout: float) -> list[str]:
 def test_knee_flexion_example_prints_values_and_stops_on_ctrl_c(endpoint, fake_box):
     box = fake_box("--listen", endpoint, "--count", "2000", "--period", "0.005")  # runs for ~10 s
     box.expect("READY")
+    # Ctrl-C as in a terminal: a test run started in the background inherits SIGINT ignored, and
+    # Python then installs no KeyboardInterrupt handler in the child
     ex = subprocess.Popen([sys.executable, str(EXAMPLES / "knee_flexion.py"), endpoint],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         lines = _read_lines(ex, 3, timeout=20.0)
         box.done(timeout=60.0)  # Ctrl-C once the box has gone silent (a blocked receive must not hang)
         ex.send_signal(signal.SIGINT)
-        _, err = ex.communicate(timeout=30)  # (a loaded machine: it may still be printing its backlog)
+        _, err = ex.communicate(timeout=10)
     finally:
         if ex.poll() is None:
             ex.kill()
