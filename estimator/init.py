@@ -28,6 +28,7 @@ from scipy.optimize import least_squares
 from scipy.signal import butter, filtfilt
 
 from kinestream.estimator.factors_joint import skew
+from kinestream.estimator.noise import NoiseParams
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +40,9 @@ INIT_RATE_HZ = 50.0
 VECTOR_PULL = 0.3
 #: Heading grid for the start of the relative-heading search, rad.
 HEADING_GRID = np.radians(np.arange(0.0, 360.0, 45.0))
+#: The long segments: (IMU, proximal joint, distal joint, mean length from the anthropometric priors, m).
+_LONG_SEGMENTS = (("thigh", "hip", "knee", NoiseParams().femur_length),
+                  ("shank", "knee", "ankle", NoiseParams().tibia_length))
 
 
 @dataclass
@@ -229,13 +233,9 @@ def _default_far_centres(out: BodyInit, up: dict[str, np.ndarray]) -> None:
     ``c_hip = c_knee + L·u`` (and likewise knee/ankle). The angles of the identified joint then
     carry an offset of that order (the caller flags them as not fully observable).
     """
-    from kinestream.estimator.noise import NoiseParams
-
-    nz = NoiseParams()
     for side in ("r", "l"):
         other = "l" if side == "r" else "r"
-        for seg, (pj, dj), L in (("thigh", ("hip", "knee"), nz.femur_length),
-                                 ("shank", ("knee", "ankle"), nz.tibia_length)):
+        for seg, pj, dj, L in _LONG_SEGMENTS:
             names = {j: f"{seg}_{side}>{j}_{side}" for j in (pj, dj)}
             known = [j for j in (pj, dj) if names[j] in out.vectors]
             if len(known) != 1 or f"{seg}_{side}" not in up:
@@ -271,14 +271,11 @@ def fill_unidentified(out: BodyInit) -> None:
     they describe are not published.
     """
     from kinestream.estimator import keys as K
-    from kinestream.estimator.noise import NoiseParams
-
     nz = NoiseParams()
     vec, axes = out.vectors, out.axes
     z, x = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
     for side in ("r", "l"):
-        for seg, near, far, L in (("thigh", "hip", "knee", nz.femur_length),
-                                  ("shank", "knee", "ankle", nz.tibia_length)):
+        for seg, near, far, L in _LONG_SEGMENTS:
             a, b = f"{seg}_{side}>{near}_{side}", f"{seg}_{side}>{far}_{side}"
             if a not in vec and b not in vec:
                 vec[a], vec[b] = 0.5 * L * z, -0.5 * L * z

@@ -203,12 +203,20 @@ def _moving_case(seed: int = 2):
                      gyr_noise=0.004, acc_noise=0.05, seed=seed, substeps=2)
 
 
-def test_smoothing_improves_inclination_and_keeps_heading_continuous():
-    t, acc, gyr, q_true = _moving_case()
+def rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def _forward_and_smoothed(t, acc, gyr, q_true):
+    """Forward and smoothed batch results and their inclination errors (deg) against the truth."""
     fwd = run_batch(t, acc, gyr)
     sm = run_batch(t, acc, gyr, smooth=True)
-    e_f, e_s = inclination_deg(fwd.q_wxyz, q_true), inclination_deg(sm.q_wxyz, q_true)
-    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    return fwd, sm, inclination_deg(fwd.q_wxyz, q_true), inclination_deg(sm.q_wxyz, q_true)
+
+
+def test_smoothing_improves_inclination_and_keeps_heading_continuous():
+    t, acc, gyr, q_true = _moving_case()
+    fwd, sm, e_f, e_s = _forward_and_smoothed(t, acc, gyr, q_true)
     assert rms(e_s) < 0.9 * rms(e_f), (rms(e_s), rms(e_f))
     assert rms(e_s) < 1.0
     # heading gauge: no jumps beyond what the motion itself does between samples
@@ -267,10 +275,7 @@ def _walk_like_case(seed: int = 4):
 
 def test_smoother_is_not_worse_than_the_forward_filter_when_the_record_ends_in_motion():
     t, acc, gyr, q_true = _walk_like_case()
-    fwd = run_batch(t, acc, gyr)
-    sm = run_batch(t, acc, gyr, smooth=True)
-    e_f, e_s = inclination_deg(fwd.q_wxyz, q_true), inclination_deg(sm.q_wxyz, q_true)
-    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    fwd, sm, e_f, e_s = _forward_and_smoothed(t, acc, gyr, q_true)
     assert rms(e_s) <= rms(e_f), (rms(e_s), rms(e_f))
     # near the end, where a backward filter would have to start in the middle of the motion (a
     # backward pass whose gravity low-pass started there was 10x worse than forward over the last 5 s;
