@@ -26,7 +26,10 @@ the mean of the rates at both ends of the interval unless ``gyr_midpoint`` is Fa
    ``|‖a‖ − g|`` above ``acc_reject_m_s2`` are left out (off by
    default). Weights that follow each sample's deviation would bias the average of an oscillating
    acceleration, hence the slow intensity;
-4. injects ``x`` into ``q`` and ``b`` and resets ``x`` to zero.
+4. injects ``x`` into ``q`` and ``b`` and resets ``x`` to zero. The heading component of ``δθ`` is a
+   consider state: no measurement observes it, so it is never injected (its variance only grows);
+   otherwise its correlation with the bias would turn the heading by a jump whenever the bias is
+   learnt (at the onset of rest), and the output orientation must be continuous for its users.
 
 Samples flagged INVALID or SATURATED, non-finite, saturated by the configured ranges or not later than the
 previous sample are rejected (counted in :attr:`OrientationFilter.rejected`) and leave the state untouched.
@@ -512,6 +515,16 @@ class OrientationFilter:
             kf.R = _EYE2 * var
             kf.update(np.array([[zg[0]], [zg[1]]]))
         x = kf.x
+        if x[2, 0] != 0.0:
+            # heading is a consider state (Schmidt): no measurement observes it, only its correlation
+            # with the bias would move it, as a jump (tens of degrees at the onset of rest after a
+            # minute of unknown vertical bias) that downstream users of the orientation cannot tell from
+            # motion. Its correction is dropped and its variance kept; the standard update of the cross
+            # covariances is already the consider-state one.
+            x[2, 0] = 0.0
+            P = kf.P.copy()
+            P[2, 2] = P_prior[2, 2]
+            kf.P = P
         if self.history is not None:
             self._record(F, P_prior, kf.P, x)
         if x.any():

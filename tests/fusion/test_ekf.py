@@ -230,6 +230,18 @@ def test_smoothing_improves_inclination_and_keeps_heading_continuous():
     assert np.all(np.linalg.eigvalsh(sm.cov[::50]) > 0)
 
 
+def test_forward_heading_does_not_jump_when_rest_reveals_the_bias():
+    """The bias learnt at the onset of rest corrects the bias, not the heading already integrated:
+    the forward output turns only with the gyroscope (heading error changes < 0.05° per sample)."""
+    t, acc, gyr, q_true = _moving_case()
+    fwd = run_batch(t, acc, gyr)
+    h = heading_deg(fwd.q_wxyz, q_true)
+    assert np.abs(np.diff(h)).max() < 0.05
+    # the bias is still learnt at rest (heading drift stops)
+    assert np.abs(np.degrees(fwd.gyr_bias_rad_s[-1]) - [0.8, -0.5, 0.6]).max() < 0.1
+    assert np.all(np.linalg.eigvalsh(fwd.cov[::50]) > 0)
+
+
 def test_oscillating_linear_acceleration_does_not_bias_inclination():
     # fixed orientation, 10 m/s² oscillation along a tilted line: horizontal and vertical parts are
     # correlated, which biases a gravity measurement that normalises each reading (by ~12° here)
