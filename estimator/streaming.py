@@ -107,10 +107,10 @@ class StreamingOptions:
             ``motion_rate_rad_s``): headings and joint vectors are not observable while standing.
         motion_rate_rad_s: rate threshold of "movement", rad/s.
         max_warmup_s: the warm-up buffer slides beyond this length while the subject keeps still.
-        hip_drift: run the streaming hip I/E drift mechanism (:class:`HipDriftDetector` + soft factor).
-        hip_drift_window_s / hip_drift_threshold_deg_s: detector window (s) and slope threshold (deg/s,
-            the offline solve's value).
-        hip_drift_sigma_deg: sigma of the soft hip-rotation prior while a drift is detected, deg.
+        hip_drift: run the streaming hip I/E drift mechanism (:class:`HipRotationAnchor` + soft factor).
+        hip_drift_window_s / hip_drift_threshold_deg_s: window (s) and slope threshold (deg/s, the
+            offline solve's value) of the residual-drift monitor reported in health.
+        hip_drift_sigma_deg: sigma of the soft hip-rotation prior on every keyframe, deg.
         converge_s: streaming time after which a self-calibration counts as ``calibrated``.
         reanchor_s: restart period of the smoother (bounded information on the statics).
         relinearize_threshold: iSAM2 relinearisation threshold (tangent-space units).
@@ -278,58 +278,65 @@ def hip_rotation_factor(key_pelvis: int, key_thigh: int, M_pelvis: np.ndarray, M
                         sign: float, target_rad: float, sigma_rad: float) -> gtsam.CustomFactor:
     """Soft prior (dim 1, rad) pulling the clinical hip rotation at one keyframe toward ``target_rad``.
 
-    Keys: pelvis and thigh IMU poses (Pose3). Jacobians by central differences on the rotation
-    tangents (the residual does not depend on positions).
+    Keys: pelvis and thigh IMU poses (Pose3). The residual depends on the rotations only; Jacobians
+    are analytic, for right (body-frame) perturbations ``R Exp(w)`` of each rotation.
     """
     Mp, Mt = np.array(M_pelvis), np.array(M_thigh)
-    eps = 1e-6
-
-    def value(Rp, Rt):
-        d = hip_rotation_rad(Rp, Rt, Mp, Mt, sign) - target_rad
-        return math.atan2(math.sin(d), math.cos(d))
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         Rp = values.atPose3(this.keys()[0]).rotation().matrix()
         Rt = values.atPose3(this.keys()[1]).rotation().matrix()
-        e = value(Rp, Rt)
+        rel = Mp.T @ Rp.T @ Rt @ Mt  # distal anatomical frame in the pelvis frame
+        d = sign * math.atan2(-rel[0, 1], rel[0, 0]) - target_rad
+        e = math.atan2(math.sin(d), math.cos(d))
         if jacobians is not None:
-            for j, (R0, other, first) in enumerate(((Rp, Rt, True), (Rt, Rp, False))):
-                J = np.zeros((1, 6))
-                for a in range(3):
-                    w = np.zeros(3)
-                    w[a] = eps
-                    Rplus = R0 @ Rotation.from_rotvec(w).as_matrix()
-                    Rminus = R0 @ Rotation.from_rotvec(-w).as_matrix()
-                    if first:
-                        ep, em = value(Rplus, other), value(Rminus, other)
-                    else:
-                        ep, em = value(other, Rplus), value(other, Rminus)
-                    J[0, a] = (ep - em) / (2 * eps)
-                jacobians[j] = J
+            # psi = atan2(-r01, r00): d psi = (r01 d r00 - r00 d r01) / (r00² + r01²)
+            g = np.array([rel[0, 1], -rel[0, 0]]) * (sign / (rel[0, 0] ** 2 + rel[0, 1] ** 2))
+            # thigh: d rel = rel [Mt^T w]x, so row 0 changes by r0 × u
+            r0 = rel[0]
+            d_thigh = np.array([[0.0, -r0[2], r0[1]], [r0[2], 0.0, -r0[0]]])  # rows 0, 1 of [r0]x
+            # pelvis: d rel = -[Mp^T w]x rel, so d rel[0, j] = u2 rel[1, j] - u1 rel[2, j]
+            d_pelvis = np.array([[0.0, -rel[2, 0], rel[1, 0]], [0.0, -rel[2, 1], rel[1, 1]]])
+            jacobians[0] = np.hstack([g @ d_pelvis @ Mp.T, np.zeros(3)]).reshape(1, 6)
+            jacobians[1] = np.hstack([g @ d_thigh @ Mt.T, np.zeros(3)]).reshape(1, 6)
         return np.array([e])
 
     return gtsam.CustomFactor(iso(1, sigma_rad), [key_pelvis, key_thigh], error)
 
 
-class HipDriftDetector:
-    """Streaming replacement of the batch hip I/E restart heuristic (model.md §10.3).
+class HipRotationAnchor:
+    """Streaming replacement of the batch hip I/E drift heuristic (model.md §10.3).
 
-    Fed with the refined hip rotation of each side (deg, one value per refined keyframe), it keeps
-    a least-squares line over the last ``window_s`` seconds. While ``|slope|`` exceeds
-    ``threshold_deg_s`` the side is *drifting*, and :attr:`target_deg` is the window's mean: the
-    estimator then adds :func:`hip_rotation_factor` soft priors toward it on the new keyframes,
-    which removes the trend (as the heuristic's zero-slope restart does) but lets ordinary
-    within-stride rotation through (sigma of several degrees).
+    Hip internal/external rotation is the heading of the leg relative to the pelvis about the femur:
+    without a magnetometer nothing but the loose hip hinge observes its slow part, so left alone it
+    random-walks (several degrees per second on simulated home walking). Its long-run mean, on the
+    other hand, does not change while the mountings stay put. The anchor keeps, per side, the running
+    mean of the refined hip rotation since the last (re)calibration (one value per refined keyframe;
+    a sum and a count, so bounded however long it runs) as :attr:`target_deg`, and the estimator adds
+    a :func:`hip_rotation_factor` soft prior toward it on every keyframe once ``min_s`` of values
+    are in: the slow component is held, ordinary within-stride rotation passes (sigma of several
+    degrees per keyframe).
+
+    For health it also fits a least-squares line over the last ``window_s`` seconds:
+    :attr:`slope_deg_s` (the residual drift) and :attr:`drifting` (``|slope|`` above
+    ``threshold_deg_s``, counted in :attr:`triggers` on each rise).
     """
 
-    def __init__(self, window_s: float = 30.0, threshold_deg_s: float = 0.05, min_s: float = 10.0) -> None:
+    def __init__(self, window_s: float = 30.0, threshold_deg_s: float = 0.05, min_s: float = 3.0) -> None:
         self.window_s, self.threshold, self.min_s = float(window_s), float(threshold_deg_s), float(min_s)
         self._t = {s: collections.deque() for s in ("r", "l")}
         self._v = {s: collections.deque() for s in ("r", "l")}
+        self._sum = {"r": 0.0, "l": 0.0}
+        self._n = {"r": 0, "l": 0}
+        self._t0 = {"r": math.nan, "l": math.nan}
         self.slope_deg_s = {"r": math.nan, "l": math.nan}
         self.drifting = {"r": False, "l": False}
         self.target_deg = {"r": math.nan, "l": math.nan}
         self.triggers = 0
+
+    def active(self, side: str) -> bool:
+        """Whether the estimator should pull ``side``'s hip rotation toward :attr:`target_deg`."""
+        return math.isfinite(self.target_deg[side])
 
     def push(self, t_s: float, ie_deg: dict[str, float]) -> None:
         for side, v in ie_deg.items():
@@ -338,23 +345,34 @@ class HipDriftDetector:
             tq, vq = self._t[side], self._v[side]
             if vq:  # unwrap against the previous value
                 v = vq[-1] + (v - vq[-1] + 180.0) % 360.0 - 180.0
+            if not self._n[side]:
+                self._t0[side] = t_s
+            self._sum[side] += v
+            self._n[side] += 1
+            if t_s - self._t0[side] >= self.min_s:
+                self.target_deg[side] = self._sum[side] / self._n[side]
             tq.append(t_s)
             vq.append(v)
             while tq and tq[0] < t_s - self.window_s:
                 tq.popleft()
                 vq.popleft()
-            if tq[-1] - tq[0] < self.min_s:
+            if tq[-1] - tq[0] < min(10.0, self.window_s):
                 continue
-            t = np.asarray(tq) - tq[0]
-            y = np.asarray(vq)
-            m = float(np.polyfit(t, y, 1)[0])
+            m = float(np.polyfit(np.asarray(tq) - tq[0], np.asarray(vq), 1)[0])
             self.slope_deg_s[side] = m
             was = self.drifting[side]
             self.drifting[side] = abs(m) > self.threshold
-            if self.drifting[side]:
-                self.target_deg[side] = float(np.mean(y))
-                if not was:
-                    self.triggers += 1
+            if self.drifting[side] and not was:
+                self.triggers += 1
+
+    def summary(self) -> dict:
+        """Health view (JSON-safe, None for not yet known): target (deg) and residual slope (deg/s) per
+        side, and the count of drift episodes."""
+        def clean(d: dict[str, float]) -> dict[str, float | None]:
+            return {k: (round(v, 4) if math.isfinite(v) else None) for k, v in d.items()}
+
+        return {"target_deg": clean(self.target_deg), "slope_deg_s": clean(self.slope_deg_s),
+                "drift_episodes": self.triggers}
 
 
 # ------------------------------------------------------------------------------------ the estimator
@@ -396,7 +414,7 @@ class StreamingEstimator:
         self._warm: list[GridStep] = []
         self._warm_moving: collections.deque[bool] = collections.deque()
         self._R_last: np.ndarray | None = None
-        self.drift = HipDriftDetector(self.opts.hip_drift_window_s, self.opts.hip_drift_threshold_deg_s)
+        self.drift = HipRotationAnchor(self.opts.hip_drift_window_s, self.opts.hip_drift_threshold_deg_s)
         self.drift_factors = 0
         self._moving_n = 0
         self._steps: collections.deque[GridStep] = collections.deque()  # not yet refined
@@ -853,7 +871,7 @@ class StreamingEstimator:
         self._stream_t0 = step.t_s
         if changed & {"pelvis", "thigh_r", "thigh_l"}:  # its window would mix two mountings
             triggers = self.drift.triggers
-            self.drift = HipDriftDetector(self.opts.hip_drift_window_s, self.opts.hip_drift_threshold_deg_s)
+            self.drift = HipRotationAnchor(self.opts.hip_drift_window_s, self.opts.hip_drift_threshold_deg_s)
             self.drift.triggers = triggers
         self._ref_ident = idf
         self.recalibrations += 1
@@ -1012,7 +1030,7 @@ class StreamingEstimator:
         self._pose_priors(graph, values, k, floating, tilt=1.0, heading=0.5, position=1.0)
         if self.opts.hip_drift:
             for side, sign in _HIP_SIGN.items():
-                if self.drift.drifting[side] and {"pelvis", f"thigh_{side}"} <= present:
+                if self.drift.active(side) and {"pelvis", f"thigh_{side}"} <= present:
                     th = _SEG_INDEX[f"thigh_{side}"]
                     graph.add(hip_rotation_factor(
                         K.pose("pelvis", k), K.pose(f"thigh_{side}", k), self._M[0], self._M[th], sign,

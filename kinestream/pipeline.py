@@ -270,7 +270,8 @@ class Pipeline:
             rtf={s: (round(st.stage_s[s] / st.data_s, 4) if st.data_s > 0 else None) for s in STAGES},
             smoother={"window_keyframes": est.window_keyframes, "updates": est.updates,
                       "restarts": est.restarts, "failures": est.failures,
-                      "recalibration": est.recalibration_health()},
+                      "recalibration": est.recalibration_health(),
+                      "hip_rotation": {**est.drift.summary(), "factors": est.drift_factors}},
             data_time_s=round(st.data_s, 3), outputs=self._output_health())
 
     def _output_health(self) -> dict:

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from kinestream.estimator import factors_angvel, factors_hinge, factors_joint, factors_segment
 from kinestream.estimator.factors_joint import skew
+from kinestream.estimator.streaming import hip_rotation_factor
 
 
 def unit_noise(dim: int):
@@ -144,3 +145,14 @@ def test_segment_factors(seed):
 def test_skew():
     a, b = np.array([1.0, 2.0, 3.0]), np.array([-0.5, 0.2, 4.0])
     np.testing.assert_allclose(skew(a) @ b, np.cross(a, b))
+
+
+def test_hip_rotation_factor_jacobians_are_analytic_and_exact():
+    R = Rotation.random(7, random_state=8).as_matrix()
+    M = Rotation.random(7, random_state=9).as_matrix()
+    kp, kt = gtsam.symbol("x", 0), gtsam.symbol("x", 1)
+    v = gtsam.Values()
+    v.insert(kp, gtsam.Pose3(gtsam.Rot3(R[0]), np.array([0.1, 0.2, 0.3])))
+    v.insert(kt, gtsam.Pose3(gtsam.Rot3(R[1]), np.array([-0.3, 0.0, 0.5])))
+    for sign in (1.0, -1.0):
+        assert_jacobians(hip_rotation_factor(kp, kt, M[0], M[1], sign, 0.3, 1.0), v, atol=1e-6)

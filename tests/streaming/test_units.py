@@ -10,7 +10,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
-from kinestream.estimator.streaming import HipDriftDetector, angles_deg, hip_rotation_factor, hip_rotation_rad
+from kinestream.estimator.streaming import (
+    HipRotationAnchor,
+    angles_deg,
+    hip_rotation_factor,
+    hip_rotation_rad,
+)
 from kinestream.grid import FusionStage, GridAssembler
 from kinestream.records import ImuSample, SampleFlag
 from kinestream.state_store import StateStore
@@ -92,16 +97,31 @@ def test_fusion_stage_names_an_imu_absent_from_the_start_and_runs_the_others():
         assert np.allclose(R[others][:, 2, 2], 1.0, atol=1e-6)  # level sensors: z up
 
 
-def test_drift_detector_triggers_on_a_trend_only():
-    det = HipDriftDetector(window_s=30.0, threshold_deg_s=0.05)
+def test_hip_anchor_holds_the_mean_since_calibration_and_reports_a_trend():
+    anchor = HipRotationAnchor(window_s=30.0, threshold_deg_s=0.05, min_s=3.0)
     rng = np.random.default_rng(0)
+    assert not anchor.active("r") and not anchor.active("l")
     for t in np.arange(0, 40, 0.1):
         osc = 5.0 * math.sin(2 * math.pi * t / 1.1)
-        det.push(float(t), {"r": osc + 0.2 * t + rng.normal(0, 0.3), "l": osc + rng.normal(0, 0.3)})
-    assert det.drifting["r"] and not det.drifting["l"]
-    assert det.slope_deg_s["r"] == pytest.approx(0.2, abs=0.02)
-    # target: the mean of the last 30 s of the drifting side
-    assert det.target_deg["r"] == pytest.approx(0.2 * 25.0, abs=0.6)
+        anchor.push(float(t), {"r": 4.0 + osc + 0.2 * t + rng.normal(0, 0.3),
+                               "l": -3.0 + osc + rng.normal(0, 0.3)})
+        if t < 2.9:
+            assert not anchor.active("r")
+    assert anchor.active("r") and anchor.active("l")
+    # target: the mean of everything since the start (not of the last window), so a drift cannot
+    # drag the level along
+    assert anchor.target_deg["l"] == pytest.approx(-3.0, abs=0.3)
+    assert anchor.target_deg["r"] == pytest.approx(4.0 + 0.2 * 20.0, abs=0.6)
+    # residual-drift monitor
+    assert anchor.drifting["r"] and not anchor.drifting["l"]
+    assert anchor.slope_deg_s["r"] == pytest.approx(0.2, abs=0.02)
+    h = anchor.summary()
+    assert h["drift_episodes"] >= 1 and h["target_deg"]["l"] == pytest.approx(-3.0, abs=0.3)
+    # values that wrap at ±180 are unwrapped before averaging
+    wrap = HipRotationAnchor(min_s=0.0)
+    for t, v in enumerate([179.0, -179.0, 179.5, -178.5]):
+        wrap.push(float(t), {"r": v})
+    assert wrap.target_deg["r"] == pytest.approx(180.25, abs=1e-9)
 
 
 def test_hip_rotation_matches_the_angle_table_and_the_factor_pulls_it():
