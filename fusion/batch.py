@@ -36,6 +36,7 @@ class FusionResult:
         at_rest: rest detector decision, (N,) bool.
         rejected: number of rejected samples (forward pass).
         gaps: number of gaps that were not integrated (forward pass).
+        acc_gated: number of samples the shock gate kept out of the gravity measurement (forward pass).
     """
 
     t_s: np.ndarray
@@ -45,6 +46,7 @@ class FusionResult:
     at_rest: np.ndarray
     rejected: int = 0
     gaps: int = 0
+    acc_gated: int = 0
 
 
 def _forward(flt: OrientationFilter, t, acc, gyr, flags) -> tuple[np.ndarray, ...]:
@@ -195,6 +197,6 @@ def run_batch(t_s, acc_m_s2, gyr_rad_s, params: FusionParams | None = None, smoo
         fwd.history = []
     qf, bf, Pf, rf, ok = _forward(fwd, t, acc, gyr, fl)
     if not smooth or not fwd.history or len(fwd.history) < 2:
-        return FusionResult(t, qf, bf, Pf, rf, fwd.rejected, fwd.gaps)
+        return FusionResult(t, qf, bf, Pf, rf, fwd.rejected, fwd.gaps, fwd.acc_gated)
     q, b, P = _smooth(t, qf, bf, Pf, ok, fwd.history)
-    return FusionResult(t, q, b, P, rf, fwd.rejected, fwd.gaps)
+    return FusionResult(t, q, b, P, rf, fwd.rejected, fwd.gaps, fwd.acc_gated)

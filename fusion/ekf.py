@@ -25,7 +25,12 @@ the mean of the rates at both ends of the interval unless ``gyr_midpoint`` is Fa
    white-equivalent variance ``acc_motion_gain · 2 τ_m / T · (u / (tau g))²`` (capped); samples with
    ``|‖a‖ − g|`` above ``acc_reject_m_s2`` are left out (off by
    default). Weights that follow each sample's deviation would bias the average of an oscillating
-   acceleration, hence the slow intensity;
+   acceleration, hence the slow intensity. Shocks are gated out instead: a sample whose deviation
+   ``‖a − a_lp‖`` from the rest detector's low-pass exceeds ``acc_gate_sigma`` times its own running
+   RMS (time constant ``acc_gate_tau_s``, floor ``acc_gate_floor_m_s2``) does not enter the low-pass
+   (counted in :attr:`OrientationFilter.acc_gated`). A tap rings for a few samples of up to ~15 g whose
+   sampled sum is no velocity change; a sustained acceleration raises the running RMS within a few
+   samples and passes;
 4. injects ``x`` into ``q`` and ``b`` and resets ``x`` to zero. The heading component of ``δθ`` is a
    consider state: no measurement observes it, so it is never injected (its variance only grows);
    otherwise its correlation with the bias would turn the heading by a jump whenever the bias is
@@ -178,6 +183,8 @@ class OrientationFilter:
             needs); recording does not change any result.
         rejected: number of samples rejected (invalid, saturated, non-finite, time not increasing).
         gaps: number of intervals longer than ``params.max_dt_s`` that were not integrated.
+        acc_gated: number of accepted samples whose accelerometer reading the shock gate kept out of the
+            gravity measurement (their gyroscope reading is integrated as usual).
         at_rest: the rest detector's current decision.
         initialized: a first valid sample has set the inclination.
     """
@@ -190,6 +197,7 @@ class OrientationFilter:
         self.kf.inv = _inv_small
         self.rejected = 0
         self.gaps = 0
+        self.acc_gated = 0
         self.history: list[StepRecord] | None = None
         self._calls = 0  # samples offered so far (index of the next one)
         self._k = -1  # index of the last accepted sample
@@ -211,6 +219,7 @@ class OrientationFilter:
         self._lp_ready = False
         self._lp = [0.0] * 6  # low-pass gyro (3) and accelerometer (3) of the rest detector
         self._rest_time = 0.0
+        self._gate_s2 = None  # running mean of ‖a − a_lp‖² for the shock gate, m²/s⁴
         self._intensity = 0.0  # low-pass mean |‖a‖ − g|, m/s²
         self._vlp = [0.0, 0.0, 0.0]  # low-pass of R(q) a in the nav frame, m/s²
         self._vlp_ready = False
@@ -356,7 +365,22 @@ class OrientationFilter:
         # gravity: accumulate the accelerometer rotated into the nav frame
         anorm = math.sqrt(ax * ax + ay * ay + az * az)
         dev = abs(anorm - p.gravity_m_s2)
-        if dev < p.acc_reject_m_s2:
+        # shock gate: a sample far outside the running spread of the accelerometer's deviations (a tap
+        # or knock rings for a few samples; sampled, its integral is not a velocity change)
+        gated = False
+        if p.acc_gate_sigma > 0.0:
+            if self._gate_s2 is None:
+                self._gate_s2 = da
+            else:
+                # winsorised running mean: a gated sample enters at the threshold, so a burst cannot
+                # inflate the spread it is judged against, while a new level of motion is accepted
+                # after some tens of milliseconds
+                thr = p.acc_gate_sigma**2 * (self._gate_s2 + p.acc_gate_floor_m_s2**2)
+                gated = da > thr
+                self._gate_s2 += dt / (p.acc_gate_tau_s + dt) * (min(da, thr) - self._gate_s2)
+                if gated:
+                    self.acc_gated += 1
+        if dev < p.acc_reject_m_s2 and not gated:
             qw, qx, qy, qz = self._q
             # v = R(q) a, via t = 2 q_vec × a; v = a + w t + q_vec × t
             tx = 2.0 * (qy * az - qz * ay)

@@ -344,3 +344,46 @@ def test_motion_noise_follows_the_velocity_swing_of_slow_translations_and_spares
     e_on = rms(inclination_deg(run_batch(t, acc, gyr).q_wxyz, q), t)
     e_off = rms(inclination_deg(run_batch(t, acc, gyr, params=off).q_wxyz, q), t)
     assert e_on < 1.05 * e_off and e_on < 0.3, (e_on, e_off)
+
+
+def _tapped(seed: int = 5):
+    """12 s at rest, tilted; at 3, 5, 7 and 9 s a tap: four ringing samples of up to 100 m/s² along a
+    horizontal direction whose sampled sum (0.3 m/s per tap) is a velocity change that did not happen."""
+    t = np.arange(int(12.0 * FS)) / FS
+    R0 = Rotation.from_euler("xy", [20.0, -10.0], degrees=True)
+    acc, gyr, q_true = synth(t, lambda _t: np.zeros(3), R0, bias=np.radians([0.2, -0.1, 0.1]),
+                             gyr_noise=0.002, acc_noise=0.02, seed=seed, substeps=1)
+    ring = 100.0 * np.array([1.0, -0.6, 0.5, -0.3])
+    d_sensor = R0.inv().apply([1.0, 0.0, 0.0])
+    taps = [int(ts * FS) for ts in (3.0, 5.0, 7.0, 9.0)]
+    for k in taps:
+        acc[k:k + len(ring)] += ring[:, None] * d_sensor
+    return t, acc, gyr, q_true, len(taps) * len(ring)
+
+
+def test_shock_gate_keeps_taps_from_tilting_a_resting_sensor():
+    t, acc, gyr, q_true, n_tap = _tapped()
+    gated = run_batch(t, acc, gyr)
+    ungated = run_batch(t, acc, gyr, params=FusionParams(acc_gate_sigma=0.0))
+    e_gated = inclination_deg(gated.q_wxyz, q_true)[t > 2.0]
+    e_ungated = inclination_deg(ungated.q_wxyz, q_true)[t > 2.0]
+    assert e_ungated.max() > 0.6, e_ungated.max()  # what the taps do to the nav-frame average
+    assert e_gated.max() < 0.15, e_gated.max()  # sensor noise alone: ~0.08°
+    # every ringing sample is gated, and hardly anything else
+    assert n_tap <= gated.acc_gated <= n_tap + 4, gated.acc_gated
+    assert ungated.acc_gated == 0
+
+
+def test_shock_gate_passes_sustained_and_oscillating_accelerations():
+    # a vertical 5 m/s² oscillation at 1.5 Hz with a 15 m/s² step of 1 s along x on top: the step stands
+    # out from the oscillation's spread by far less than the gate's 6 sigma
+    t = np.arange(int(10.0 * FS)) / FS
+    R0 = Rotation.from_euler("xy", [10.0, -20.0], degrees=True)
+
+    def lin(tt):
+        return np.array([15.0 if 4.0 <= tt < 5.0 else 0.0, 0.0, 5.0 * math.sin(2 * math.pi * 1.5 * tt)])
+
+    acc, gyr, _ = synth(t, lambda _t: np.zeros(3), R0, gyr_noise=0.003, acc_noise=0.05, substeps=1,
+                        acc_nav=lin)
+    r = run_batch(t, acc, gyr)
+    assert r.acc_gated == 0, r.acc_gated
