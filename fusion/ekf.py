@@ -25,12 +25,11 @@ the mean of the rates at both ends of the interval unless ``gyr_midpoint`` is Fa
    white-equivalent variance ``acc_motion_gain · 2 τ_m / T · (u / (tau g))²`` (capped); samples with
    ``|‖a‖ − g|`` above ``acc_reject_m_s2`` are left out (off by
    default). Weights that follow each sample's deviation would bias the average of an oscillating
-   acceleration, hence the slow intensity. Shocks are gated out instead: a sample whose deviation
-   ``‖a − a_lp‖`` from the rest detector's low-pass exceeds ``acc_gate_sigma`` times its own running
-   RMS (time constant ``acc_gate_tau_s``, floor ``acc_gate_floor_m_s2``) does not enter the low-pass
-   (counted in :attr:`OrientationFilter.acc_gated`). A tap rings for a few samples of up to ~15 g whose
-   sampled sum is no velocity change; a sustained acceleration raises the running RMS within a few
-   samples and passes;
+   acceleration, hence the slow intensity. Shocks are gated out instead: a sample whose linear
+   acceleration ``‖R(q) a − g e_z‖`` exceeds ``acc_gate_sigma`` times its own winsorised running RMS
+   (time constant ``acc_gate_tau_s``, floor ``acc_gate_floor_m_s2``) enters neither the low-pass nor the
+   velocity swing (counted in :attr:`OrientationFilter.acc_gated`). A tap rings for a few samples of up
+   to ~15 g whose sampled sum is no velocity change; motion raises the running RMS and passes;
 4. injects ``x`` into ``q`` and ``b`` and resets ``x`` to zero. The heading component of ``δθ`` is a
    consider state: no measurement observes it, so it is never injected (its variance only grows);
    otherwise its correlation with the bias would turn the heading by a jump whenever the bias is
@@ -219,7 +218,7 @@ class OrientationFilter:
         self._lp_ready = False
         self._lp = [0.0] * 6  # low-pass gyro (3) and accelerometer (3) of the rest detector
         self._rest_time = 0.0
-        self._gate_s2 = None  # running mean of ‖a − a_lp‖² for the shock gate, m²/s⁴
+        self._gate_s2 = None  # running mean of ‖R(q) a − g e_z‖² for the shock gate, m²/s⁴
         self._intensity = 0.0  # low-pass mean |‖a‖ − g|, m/s²
         self._vlp = [0.0, 0.0, 0.0]  # low-pass of R(q) a in the nav frame, m/s²
         self._vlp_ready = False
@@ -365,30 +364,31 @@ class OrientationFilter:
         # gravity: accumulate the accelerometer rotated into the nav frame
         anorm = math.sqrt(ax * ax + ay * ay + az * az)
         dev = abs(anorm - p.gravity_m_s2)
-        # shock gate: a sample far outside the running spread of the accelerometer's deviations (a tap
-        # or knock rings for a few samples; sampled, its integral is not a velocity change)
+        qw, qx, qy, qz = self._q
+        # v = R(q) a, via t = 2 q_vec × a; v = a + w t + q_vec × t
+        tx = 2.0 * (qy * az - qz * ay)
+        ty = 2.0 * (qz * ax - qx * az)
+        tz = 2.0 * (qx * ay - qy * ax)
+        vx = ax + qw * tx + qy * tz - qz * ty
+        vy = ay + qw * ty + qz * tx - qx * tz
+        vz = az + qw * tz + qx * ty - qy * tx
+        # shock gate on the linear acceleration v − g e_z: a sample far outside its running spread (a
+        # tap or knock rings for a few samples; sampled, its integral is not a velocity change)
         gated = False
         if p.acc_gate_sigma > 0.0:
+            d2 = vx * vx + vy * vy + (vz - p.gravity_m_s2) ** 2
             if self._gate_s2 is None:
-                self._gate_s2 = da
+                self._gate_s2 = d2
             else:
                 # winsorised running mean: a gated sample enters at the threshold, so a burst cannot
                 # inflate the spread it is judged against, while a new level of motion is accepted
                 # after some tens of milliseconds
                 thr = p.acc_gate_sigma**2 * (self._gate_s2 + p.acc_gate_floor_m_s2**2)
-                gated = da > thr
-                self._gate_s2 += dt / (p.acc_gate_tau_s + dt) * (min(da, thr) - self._gate_s2)
+                gated = d2 > thr
+                self._gate_s2 += dt / (p.acc_gate_tau_s + dt) * (min(d2, thr) - self._gate_s2)
                 if gated:
                     self.acc_gated += 1
         if dev < p.acc_reject_m_s2 and not gated:
-            qw, qx, qy, qz = self._q
-            # v = R(q) a, via t = 2 q_vec × a; v = a + w t + q_vec × t
-            tx = 2.0 * (qy * az - qz * ay)
-            ty = 2.0 * (qz * ax - qx * az)
-            tz = 2.0 * (qx * ay - qy * ax)
-            vx = ax + qw * tx + qy * tz - qz * ty
-            vy = ay + qw * ty + qz * tx - qx * tz
-            vz = az + qw * tz + qx * ty - qy * tx
             acc = self._acc
             acc[0] += vx
             acc[1] += vy

@@ -59,19 +59,20 @@ class FusionParams:
             would bias that average (measured on BROAD: 0.9° → 13° RMSE on fast translation).
         acc_reject_m_s2: samples with ``|‖a‖ − g|`` above this do not enter the gravity average, m/s²
             (``inf`` by default for the same reason; saturated samples are rejected anyway).
-        acc_gate_sigma: shock gate: a sample whose accelerometer deviation ``‖a − a_lp‖`` (``a_lp`` the rest
-            detector's low-pass) exceeds this many times its running RMS is kept out of the gravity
-            measurement (0 switches the gate off); its gyroscope reading is used as usual. A tap or knock
-            makes the accelerometer ring for a few samples at up to ~15 g; in the nav-frame average those
-            samples are a velocity change that did not happen (BROAD tapping: up to 1° of tilt per hard
-            tap). Human motion ramps up over tens of milliseconds and is not gated (the simulator's
-            walking, home and calibration runs: no sample gated).
-        acc_gate_tau_s: time constant of the running mean of ``‖a − a_lp‖²``, s. It is winsorised: a
-            gated sample enters at the threshold, so a burst does not widen the spread it is judged
-            against, while the threshold still grows by a factor ``1 + dt/tau · (acc_gate_sigma² − 1)``
-            per gated sample and so follows a genuinely new level of motion.
-        acc_gate_floor_m_s2: added in quadrature to the running RMS, m/s², so that a sensor at rest (RMS
-            of the noise only) does not gate ordinary motion onsets.
+        acc_gate_sigma: shock gate: a sample whose linear acceleration ``‖R(q) a − g e_z‖`` exceeds this many
+            times its running RMS is kept out of the gravity measurement (0 switches the gate off); its
+            gyroscope reading is used as usual. A tap or knock makes the accelerometer ring for a few
+            samples at up to ~15 g; in the nav-frame average those samples are a velocity change that did
+            not happen (BROAD tapping: up to 1° of tilt per hard tap). Human motion, including abrupt
+            stops of a hand-held sensor (~3 g in one sample), stays below the threshold: on BROAD only the
+            two tapping trials gate samples, and on the simulator's walking, home and calibration runs
+            none. Gating only the first sample of such a real event costs more than gating nothing.
+        acc_gate_tau_s: time constant of the running mean of the squared linear acceleration, s. It is
+            winsorised: a gated sample enters at the threshold, so a burst does not widen the spread it is
+            judged against, while the threshold still grows by a factor ``1 + dt/tau · (acc_gate_sigma² −
+            1)`` per gated sample and so follows a genuinely new level of motion.
+        acc_gate_floor_m_s2: added in quadrature to the running RMS, m/s²; with the default sigma a sensor
+            handled calmly gates from about 8·√2·3 ≈ 34 m/s² (3.5 g).
         rest_tau_s: time constant of the low-pass filters used by the rest detector, s.
         rest_gyr_dev_rad_s: rest needs ``‖ω − ω_lp‖`` below this, rad/s.
         rest_acc_dev_m_s2: rest needs ``‖a − a_lp‖`` below this, m/s².
@@ -107,9 +108,9 @@ class FusionParams:
     acc_dev_deadzone_m_s2: float = 20.0
     acc_dev_tau_s: float = 2.0
     acc_reject_m_s2: float = math.inf
-    acc_gate_sigma: float = 6.0
+    acc_gate_sigma: float = 8.0
     acc_gate_tau_s: float = 1.0
-    acc_gate_floor_m_s2: float = 1.0
+    acc_gate_floor_m_s2: float = 3.0
     rest_tau_s: float = 0.5
     rest_gyr_dev_rad_s: float = math.radians(2.0)
     rest_acc_dev_m_s2: float = 0.5

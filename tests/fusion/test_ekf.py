@@ -347,13 +347,14 @@ def test_motion_noise_follows_the_velocity_swing_of_slow_translations_and_spares
 
 
 def _tapped(seed: int = 5):
-    """12 s at rest, tilted; at 3, 5, 7 and 9 s a tap: four ringing samples of up to 100 m/s² along a
-    horizontal direction whose sampled sum (0.3 m/s per tap) is a velocity change that did not happen."""
+    """12 s at rest, tilted; at 3, 5, 7 and 9 s a tap: four ringing samples of up to 150 m/s² (like the
+    BROAD tapping trials) along a horizontal direction, whose sampled sum (0.35 m/s per tap) is a
+    velocity change that did not happen."""
     t = np.arange(int(12.0 * FS)) / FS
     R0 = Rotation.from_euler("xy", [20.0, -10.0], degrees=True)
     acc, gyr, q_true = synth(t, lambda _t: np.zeros(3), R0, bias=np.radians([0.2, -0.1, 0.1]),
                              gyr_noise=0.002, acc_noise=0.02, seed=seed, substeps=1)
-    ring = 100.0 * np.array([1.0, -0.6, 0.5, -0.3])
+    ring = np.array([150.0, -100.0, 80.0, -60.0])
     d_sensor = R0.inv().apply([1.0, 0.0, 0.0])
     taps = [int(ts * FS) for ts in (3.0, 5.0, 7.0, 9.0)]
     for k in taps:
@@ -376,7 +377,7 @@ def test_shock_gate_keeps_taps_from_tilting_a_resting_sensor():
 
 def test_shock_gate_passes_sustained_and_oscillating_accelerations():
     # a vertical 5 m/s² oscillation at 1.5 Hz with a 15 m/s² step of 1 s along x on top: the step stands
-    # out from the oscillation's spread by far less than the gate's 6 sigma
+    # out from the oscillation's spread by far less than the gate's 8 sigma
     t = np.arange(int(10.0 * FS)) / FS
     R0 = Rotation.from_euler("xy", [10.0, -20.0], degrees=True)
 
