@@ -388,6 +388,8 @@ class OrientationFilter:
                 self._gate_s2 += dt / (p.acc_gate_tau_s + dt) * (min(d2, thr) - self._gate_s2)
                 if gated:
                     self.acc_gated += 1
+                    # the shock shakes the gyroscope too: its rate over this interval is uncertain
+                    self._shock_var += (p.acc_gate_gyr_std_rad_s * dt) ** 2
         if dev < p.acc_reject_m_s2 and not gated:
             acc = self._acc
             acc[0] += vx
@@ -426,6 +428,7 @@ class OrientationFilter:
     # ------------------------------------------------------------------ internals
     def _clear_period(self) -> None:
         self._T = 0.0
+        self._shock_var = 0.0  # attitude variance added by the shocks of this period, rad²
         self._acc = [0.0, 0.0, 0.0, 0.0]  # Σ R a (3, m/s²) and Σ |‖a‖ − g| (m/s²)
         self._n_acc = 0
 
@@ -493,7 +496,7 @@ class OrientationFilter:
         F = _EYE6.copy()
         F[0:3, 3:6] = (-0.5 * T) * (self._R0 + R1)
         sb = p.bias_walk_rest_rad_s2 if self.at_rest else p.bias_walk_rad_s2
-        kf.predict(F=F, Q=_Q_ATT * (p.gyr_noise_rad_s**2 * T) + _Q_BIAS * (sb * sb * T))
+        kf.predict(F=F, Q=_Q_ATT * (p.gyr_noise_rad_s**2 * T + self._shock_var) + _Q_BIAS * (sb * sb * T))
         P_prior = kf.P
         zg = None
         if self._n_acc > 0:

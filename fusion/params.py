@@ -71,6 +71,10 @@ class FusionParams:
             winsorised: a gated sample enters at the threshold, so a burst does not widen the spread it is
             judged against, while the threshold still grows by a factor ``1 + dt/tau · (acc_gate_sigma² −
             1)`` per gated sample and so follows a genuinely new level of motion.
+        acc_gate_gyr_std_rad_s: one-sigma error of the gyroscope over a gated sample's interval, rad/s: a
+            shock shakes the gyroscope as well (BROAD tapping: single-sample rate spikes of 1–2 rad/s), so
+            each gated sample adds ``(acc_gate_gyr_std_rad_s · dt)²`` to the attitude covariance and the
+            gravity update pulls the tilt back sooner.
         acc_gate_floor_m_s2: added in quadrature to the running RMS, m/s²; with the default sigma a sensor
             handled calmly gates from about 8·√2·3 ≈ 34 m/s² (3.5 g).
         rest_tau_s: time constant of the low-pass filters used by the rest detector, s.
@@ -111,6 +115,7 @@ class FusionParams:
     acc_gate_sigma: float = 8.0
     acc_gate_tau_s: float = 1.0
     acc_gate_floor_m_s2: float = 3.0
+    acc_gate_gyr_std_rad_s: float = 1.0
     rest_tau_s: float = 0.5
     rest_gyr_dev_rad_s: float = math.radians(2.0)
     rest_acc_dev_m_s2: float = 0.5

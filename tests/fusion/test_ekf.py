@@ -388,3 +388,16 @@ def test_shock_gate_passes_sustained_and_oscillating_accelerations():
                         acc_nav=lin)
     r = run_batch(t, acc, gyr)
     assert r.acc_gated == 0, r.acc_gated
+
+
+def test_a_gated_shock_adds_attitude_uncertainty():
+    # the gyroscope is shaken too: each gated sample adds (acc_gate_gyr_std_rad_s · dt)² to the tilt variance
+    t, acc, gyr, _, _ = _tapped()
+    k = int(3.0 * FS)  # first tap
+    before, after = k - 2, k + 10  # the covariance steps around it (every 4 samples at 200 Hz)
+    var = lambda r, i: float(r.cov[i, 0, 0])  # noqa: E731
+    shaken = run_batch(t, acc, gyr)
+    calm = run_batch(t, acc, gyr, params=FusionParams(acc_gate_gyr_std_rad_s=0.0))
+    added = 4 * (FusionParams().acc_gate_gyr_std_rad_s / FS) ** 2  # four gated samples
+    assert var(calm, after) < 1.1 * var(calm, before)
+    assert var(shaken, after) - var(calm, after) > 0.5 * added, (var(shaken, after), var(calm, after), added)
