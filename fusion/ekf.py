@@ -389,7 +389,8 @@ class OrientationFilter:
                 if gated:
                     self.acc_gated += 1
                     # the shock shakes the gyroscope too: its rate over this interval is uncertain
-                    self._shock_var += (p.acc_gate_gyr_std_rad_s * dt) ** 2
+                    # (a gap is not integrated and inflates the covariance by itself)
+                    self._shock_var += (p.acc_gate_gyr_std_rad_s * min(dt, p.max_dt_s)) ** 2
         if dev < p.acc_reject_m_s2 and not gated:
             acc = self._acc
             acc[0] += vx

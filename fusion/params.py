@@ -71,12 +71,12 @@ class FusionParams:
             winsorised: a gated sample enters at the threshold, so a burst does not widen the spread it is
             judged against, while the threshold still grows by a factor ``1 + dt/tau · (acc_gate_sigma² −
             1)`` per gated sample and so follows a genuinely new level of motion.
+        acc_gate_floor_m_s2: added in quadrature to the running RMS, m/s²; with the default sigma a sensor at
+            rest gates from 8·3 = 24 m/s² (2.4 g), one moving with a 3 m/s² RMS from 8·√(3² + 3²) ≈ 34 m/s².
         acc_gate_gyr_std_rad_s: one-sigma error of the gyroscope over a gated sample's interval, rad/s: a
             shock shakes the gyroscope as well (BROAD tapping: single-sample rate spikes of 1–2 rad/s), so
-            each gated sample adds ``(acc_gate_gyr_std_rad_s · dt)²`` to the attitude covariance and the
-            gravity update pulls the tilt back sooner.
-        acc_gate_floor_m_s2: added in quadrature to the running RMS, m/s²; with the default sigma a sensor
-            handled calmly gates from about 8·√2·3 ≈ 34 m/s² (3.5 g).
+            each gated sample adds ``(acc_gate_gyr_std_rad_s · dt)²`` (dt its interval, at most ``max_dt_s``)
+            to the attitude covariance and the gravity update pulls the tilt back sooner.
         rest_tau_s: time constant of the low-pass filters used by the rest detector, s.
         rest_gyr_dev_rad_s: rest needs ``‖ω − ω_lp‖`` below this, rad/s.
         rest_acc_dev_m_s2: rest needs ``‖a − a_lp‖`` below this, m/s².
