@@ -61,10 +61,10 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from kinestream.conventions import GRAVITY, JOINTS, SEGMENTS, joint_angles_rad, joint_slice
-from kinestream.estimator import frames, init
+from kinestream.estimator import frames, init, so3
 from kinestream.estimator import keys as K
 from kinestream.estimator import recalibration as recal
 from kinestream.estimator.bodymodel import (
@@ -230,12 +230,8 @@ def angles_deg(R_seg: np.ndarray, M: np.ndarray) -> np.ndarray:
     """
     A = R_seg @ M[None]  # anatomical → nav
     rel = np.swapaxes(A[:, _PROX], -1, -2) @ A[:, _DIST]  # (N, 6, 3, 3)
-    n = rel.shape[0]
-    abc = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_euler("XYZ").reshape(n, len(JOINTS), 3)
-    out = np.empty((n, 18))
-    for j, joint in enumerate(JOINTS):
-        out[:, joint_slice(joint)] = np.degrees(abc[:, j] * _SIGNS[j])
-    return out
+    # JOINTS order is the column order (joint_slice(JOINTS[j]) = 3j … 3j + 2)
+    return np.degrees(so3.euler_xyz(rel) * _SIGNS).reshape(len(rel), 18)
 
 
 def _euler_rate_inverse(abc: np.ndarray) -> np.ndarray:
@@ -252,12 +248,7 @@ def _rel_correction(D_a: np.ndarray, D_b: np.ndarray, t_a: float, t_b: float, t:
     """(len(t), 7, 3, 3) corrections slerped between keyframe corrections D_a (t_a) and D_b (t_b)."""
     if t_b <= t_a:
         return np.broadcast_to(D_b, (len(t), _NSEG, 3, 3)).copy()
-    out = np.empty((len(t), _NSEG, 3, 3))
-    tt = np.clip(t, t_a, t_b)
-    for s in range(_NSEG):
-        sl = Slerp([t_a, t_b], Rotation.from_matrix(np.stack([D_a[s], D_b[s]])))
-        out[:, s] = sl(tt).as_matrix()
-    return out
+    return so3.slerp(D_a, D_b, (np.clip(t, t_a, t_b) - t_a) / (t_b - t_a))
 
 
 def _project_so3(R: np.ndarray) -> np.ndarray:
@@ -939,11 +930,8 @@ class StreamingEstimator:
         if step.missing:
             w = np.where(np.isfinite(w), w, 0.0)  # placeholders: those joints are NaN anyway
         R = step.R_fused
-        rel = np.empty((len(JOINTS), 3))
-        for j in range(len(JOINTS)):
-            p, d = _PROX[j], _DIST[j]
-            rel[j] = w[d] - R[d].T @ R[p] @ w[p]
-        self._relw.append(rel)
+        w_p_nav = np.einsum("nij,nj->ni", R[_PROX], w[_PROX])
+        self._relw.append(w[_DIST] - np.einsum("nji,nj->ni", R[_DIST], w_p_nav))  # w_D − R_Dᵀ R_P w_P
         keep = int(self.opts.observability_s * self.rate_hz / self._live_every)
         while len(self._relw) > keep:
             self._relw.popleft()
