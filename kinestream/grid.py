@@ -189,12 +189,12 @@ class FusionStage:
         self.rejected_steps = 0
 
     def update(self, step: RawStep) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]] | None:
-        R = np.empty((len(SEGMENTS), 3, 3))
-        b = np.empty((len(SEGMENTS), 3))
         t = step.t_s
         acc, gyr = step.acc.tolist(), step.gyr.tolist()
         stale = step.stale
         missing = []
+        q = np.empty((len(SEGMENTS), 4))
+        b = np.empty((len(SEGMENTS), 3))
         for i, f in enumerate(self.filters):
             seg = SEGMENTS[i]
             is_stale = bool(stale) and seg in stale
@@ -202,15 +202,17 @@ class FusionStage:
                 a, g = acc[i], gyr[i]
                 f.step(t, a[0], a[1], a[2], g[0], g[1], g[2], 0)
             if not f.initialized:
-                R[i] = np.eye(3)
+                q[i] = (1.0, 0.0, 0.0, 0.0)  # identity placeholder
                 b[i] = 0.0
                 missing.append(seg)
                 continue
             if is_stale:
                 missing.append(seg)
-            R[i] = quat_to_matrix(f.q_wxyz)
+            q[i] = f.q_wxyz
             b[i] = f.gyr_bias_rad_s
         if len(missing) == len(SEGMENTS):
             self.rejected_steps += 1
             return None
+        # all seven rotation matrices in one call: quat_to_matrix on (7,) component arrays → (3, 3, 7)
+        R = np.ascontiguousarray(np.moveaxis(quat_to_matrix(q.T), -1, 0))
         return R, b, tuple(missing)
