@@ -41,8 +41,9 @@ point moved more than ``relinearize_threshold``. Measured figures are printed by
 ``python -m kinestream.bench pipeline``.
 
 Quality: ``std_deg`` is the marginal standard deviation of each angle from the joint marginal
-covariance of the proximal and distal IMU rotations (GTSAM ``Marginals`` on the smoother's window,
-recomputed every ``quality_every_s``), mapped through the Jacobian of the X-Y-Z decomposition.
+covariance of the proximal and distal IMU rotations (the smoother's window linearised at its
+estimate, all other variables eliminated, recomputed every ``quality_every_s``), mapped through the
+Jacobian of the X-Y-Z decomposition.
 ``observable`` is False for the rotation and adduction DOFs of a hip or ankle while the relative
 angular velocity over the last ``observability_s`` is nearly single-axis (its second singular value
 below ``observability_ratio`` of the first): with 1-DOF motion a ball joint's axial rotation is not
@@ -686,7 +687,8 @@ class StreamingEstimator:
         ro = self.opts.recal
         w = step.gyr - step.gyr_bias
         present = np.array([seg not in step.missing for seg in SEGMENTS])
-        rates = np.linalg.norm(np.where(np.isfinite(w), w, 0.0), axis=1)
+        w = np.where(np.isfinite(w), w, 0.0)
+        rates = np.linalg.norm(w, axis=1)
         ev = self._donning.push(step.t_s, rates, step.acc, present)
         if ev == "doffed":
             log.warning("all IMUs at rest for %.0f s (at %.1f s): sensors off the body?", ro.doff_min_s,
@@ -704,8 +706,8 @@ class StreamingEstimator:
         buf = self._rbuf
         if step.t_s < self._buffer_from:
             return []
-        buf.push(step.t_s, np.where(np.isfinite(step.acc), step.acc, 0.0), np.where(np.isfinite(w), w, 0.0),
-                 step.R_fused, ~present, step.gyr_bias)
+        buf.push(step.t_s, np.where(np.isfinite(step.acc), step.acc, 0.0), w, step.R_fused, ~present,
+                 step.gyr_bias)
         if self._settle and min(self._settle.values()) <= step.t_s:
             self._set_recal_flags(step.t_s)
         if self._check is not None:
@@ -930,8 +932,8 @@ class StreamingEstimator:
         if step.missing:
             w = np.where(np.isfinite(w), w, 0.0)  # placeholders: those joints are NaN anyway
         R = step.R_fused
-        w_p_nav = np.einsum("nij,nj->ni", R[_PROX], w[_PROX])
-        self._relw.append(w[_DIST] - np.einsum("nji,nj->ni", R[_DIST], w_p_nav))  # w_D − R_Dᵀ R_P w_P
+        w_p_nav = R[_PROX] @ w[_PROX][:, :, None]
+        self._relw.append(w[_DIST] - (np.swapaxes(R[_DIST], 1, 2) @ w_p_nav)[:, :, 0])  # w_D − R_Dᵀ R_P w_P
         keep = int(self.opts.observability_s * self.rate_hz / self._live_every)
         while len(self._relw) > keep:
             self._relw.popleft()
@@ -1269,12 +1271,19 @@ class StreamingEstimator:
         """Marginal std of the 18 angles at keyframe ``kf`` (joint marginals of the IMU rotations)."""
         sm = self._smoother
         try:
-            marg = gtsam.Marginals(sm.getFactors(), sm.calculateEstimate())
             segs = [s for s in SEGMENTS if s in kf.present]
-            keys = gtsam.KeyVector([K.pose(s, kf.k) for s in segs])
-            cov = marg.jointMarginalCovariance(keys).fullMatrix()
+            keys = [K.pose(s, kf.k) for s in segs]
+            order = gtsam.Ordering()
+            for key in keys:
+                order.push_back(key)
+            # the joint marginal information of these poses, by eliminating every other variable of the
+            # window linearised at the estimate (what gtsam.Marginals does, without the Bayes-tree
+            # shortcuts it needs to join separate cliques), inverted
+            lin = sm.getFactors().linearize(sm.calculateEstimate())
+            info, _ = lin.marginal(keys).hessian(order)
+            cov = np.linalg.inv(info)
             col = {_SEG_INDEX[s]: n for n, s in enumerate(segs)}
-        except RuntimeError as exc:
+        except (RuntimeError, np.linalg.LinAlgError) as exc:
             log.debug("marginals failed: %s", exc)
             self._std_deg = np.full(18, np.nan)
             return
