@@ -5,7 +5,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from conftest import assert_jacobians
+from jacobian_check import assert_jacobians
 from scipy.spatial.transform import Rotation
 
 from kinestream.estimator import factors_angvel, factors_hinge, factors_joint, factors_segment

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from conftest import analytic_jacobians, assert_jacobians
+from jacobian_check import analytic_jacobians, assert_jacobians
 from scipy.spatial.transform import Rotation
 
 from kinestream.estimator import factors_angvel, factors_hinge, factors_joint, factors_keyframe
