@@ -411,6 +411,7 @@ class StreamingEstimator:
         self._moving_n = 0
         self._steps: collections.deque[GridStep] = collections.deque()  # not yet refined
         self._step_count = 0
+        self._watch_every = 1
         self._kfs: collections.deque[_Keyframe] = collections.deque()  # in the smoother window
         self._last_refined_kf: _Keyframe | None = None
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
@@ -619,7 +620,10 @@ class StreamingEstimator:
                         for j, s in enumerate(warm) if j % self._spk == 0}
         self._D_init = D0
         ro = self.opts.recal
-        self._rbuf = recal.StepBuffer(ro.buffer_s, ro.buffer_rate_hz, rate, ro.motion_rate_rad_s)
+        # the mounting watch (donning detector and re-identification buffer) runs at the buffer's rate
+        self._watch_every = max(1, int(round(rate / ro.buffer_rate_hz)))
+        self._rbuf = recal.StepBuffer(ro.buffer_s, ro.buffer_rate_hz, rate / self._watch_every,
+                                      ro.motion_rate_rad_s)
         moving_frac = float(np.mean([bool(m) for m in self._warm_moving])) if self._warm_moving else 0.0
         if known is None and moving_frac >= ro.min_moving_fraction:
             # the self-calibration is the reference of later mounting checks (same method, same biases)
@@ -683,7 +687,8 @@ class StreamingEstimator:
                 "last": self.last_recalibration}
 
     def _watch_mounting(self, step: GridStep) -> list[JointAngles]:
-        """Per grid step: donning detector, re-identification buffer, and the mounting checks."""
+        """Every ``_watch_every``-th grid step (the re-identification buffer's rate,
+        ``buffer_rate_hz``): donning detector, re-identification buffer, and the mounting checks."""
         ro = self.opts.recal
         w = step.gyr - step.gyr_bias
         present = np.array([seg not in step.missing for seg in SEGMENTS])
@@ -912,10 +917,10 @@ class StreamingEstimator:
     # ----------------------------------------------------------------------------- streaming
     def _stream(self, step: GridStep) -> list[JointAngles]:
         out: list[JointAngles] = []
-        if self.opts.recal.enabled and not self._warm_D:
+        idx = self._step_count
+        if self.opts.recal.enabled and not self._warm_D and idx % self._watch_every == 0:
             out += self._watch_mounting(step)
         self._steps.append(step)
-        idx = self._step_count
         self._step_count += 1
         if idx % self._spk == 0:
             out += self._keyframe(step, idx)
