@@ -367,6 +367,14 @@ class HipRotationAnchor:
                 "drift_episodes": self.triggers}
 
 
+#: A knee whose relative angular velocity (distal IMU frame, over the warm-up) has a second singular
+#: value above this fraction of the first does not move like a hinge. Measured over the 30 s
+#: self-calibration warm-up: 0.12-0.20 on the simulated treadmill and home walks (soft-tissue motion
+#: included); 0.69-0.71 on the qmt full-body recording, whose knees fail an orientation-free hinge
+#: test as badly as a left thigh paired with a right shank.
+KNEE_HINGE_MAX_RATIO = 0.4
+
+
 # ------------------------------------------------------------------------------------ the estimator
 @dataclass
 class _Keyframe:
@@ -440,6 +448,8 @@ class StreamingEstimator:
         self._absent_at_start: frozenset[str] = frozenset()
         self._nan_cols = np.zeros(18, dtype=bool)
         self._doubtful_cols = np.zeros(18, dtype=bool)
+        #: warm-up data against the body model: knee hinge ratios and the knees that failed
+        self.model_fit: dict = {"knee_hinge_ratio": {}, "unfit": []}
         self._last_present: frozenset[str] = frozenset(SEGMENTS)
         # donning / slip (see the module docstring of estimator/recalibration.py)
         self._donning = recal.DonningDetector(self.opts.recal)
@@ -578,6 +588,7 @@ class StreamingEstimator:
         bi = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors, axes_known,
                              absent=absent)
         self._set_unpublished(absent)
+        self._check_model_fit(bi)
         if known is not None and known.pelvis_up is not None:
             pelvis_up = np.asarray(known.pelvis_up, float)
         elif "pelvis" in absent:
@@ -664,6 +675,28 @@ class StreamingEstimator:
                 for joint in JOINTS:
                     if joint.name == "knee" and (seg == "pelvis" or joint.side == seg[-1]):
                         self._doubtful_cols[joint_slice(joint)] = True
+
+    def _check_model_fit(self, bi: init.BodyInit) -> None:
+        """Knees that did not move like hinges during the warm-up: their leg's joints are flagged not
+        observable (the body model does not describe that data) and named in :attr:`model_fit`."""
+        self.model_fit = {"knee_hinge_ratio": {}, "unfit": []}
+        for side in ("r", "l"):
+            j = bi.joints.get(f"knee_{side}")
+            if j is None or not math.isfinite(j.axis_ratio):
+                continue
+            self.model_fit["knee_hinge_ratio"][f"knee_{side}"] = round(float(j.axis_ratio), 3)
+            if j.axis_ratio <= KNEE_HINGE_MAX_RATIO:
+                continue
+            log.warning("knee_%s did not move like a hinge during the warm-up (relative rate ratio %.2f, "
+                        "a hinge gives below %.2f): check that thigh_%s and shank_%s are the IMUs on that "
+                        "thigh and shank and that both stream; the %s leg's angles are flagged not "
+                        "observable",
+                        side, j.axis_ratio, KNEE_HINGE_MAX_RATIO, side, side,
+                        "right" if side == "r" else "left")
+            self.model_fit["unfit"].append(f"knee_{side}")
+            for joint in JOINTS:
+                if joint.side == side:
+                    self._doubtful_cols[joint_slice(joint)] = True
 
     def _publishable(self, t_s: float, angles: np.ndarray, std: np.ndarray, missing: tuple[str, ...],
                      stage: str) -> JointAngles:

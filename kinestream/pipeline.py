@@ -271,7 +271,8 @@ class Pipeline:
             smoother={"window_keyframes": est.window_keyframes, "updates": est.updates,
                       "restarts": est.restarts, "failures": est.failures,
                       "recalibration": est.recalibration_health(),
-                      "hip_rotation": {**est.drift.summary(), "factors": est.drift_factors}},
+                      "hip_rotation": {**est.drift.summary(), "factors": est.drift_factors},
+                      "model_fit": est.model_fit},
             data_time_s=round(st.data_s, 3), outputs=self._output_health())
 
     def _output_health(self) -> dict:

@@ -82,9 +82,38 @@ def test_live_and_refined_stages_quality_and_state(replay_run):
     assert obs.shape == (200, 18) and obs[:, ANGLE_COLUMNS.index("knee_flexion_r")].all()
     # live latency measured (in-process replay at max speed)
     assert stats.latency_ms["live_p50"] is not None
+    # the simulated knees are hinges: the warm-up's model-fit check passes both
+    fit = health[-1]["smoother"]["model_fit"]
+    assert fit["unfit"] == [] and set(fit["knee_hinge_ratio"]) == {"knee_r", "knee_l"}
+    assert all(r < 0.4 for r in fit["knee_hinge_ratio"].values())
     # state persisted at the end
     doc = StateStore(out / "state").load()
     assert doc is not None and doc["state"] == "provisional" and len(doc["vectors_m"]) == 12
+
+
+def test_a_knee_that_is_no_hinge_is_named_and_its_leg_flagged(sim_treadmill):
+    """A right shank IMU flapping on a loose strap (its rate gets an independent 3-axis component,
+    about 2 rad/s RMS, band-limited to ~3 Hz): that knee does not move like a hinge over the warm-up;
+    the estimator names it and publishes the right leg's joints as not observable, the left leg's
+    knee as usual."""
+    from kinestream.estimator.streaming import StreamingOptions
+    from kinestream.sources import ArraySource, load_recording
+
+    rec = load_recording(sim_treadmill / "recording.kcap")
+    d = rec.segments["shank_r"]
+    rng = np.random.default_rng(5)
+    k = np.exp(-np.arange(0, 0.5, 1.0 / d.rate_hz) / 0.05)  # ~3 Hz first-order smoothing kernel
+    flap = np.stack([np.convolve(rng.normal(0.0, 1.0, len(d)), k, "same") for _ in range(3)], axis=1)
+    d.gyr_rad_s[:] += flap * (2.0 / flap.std())
+    records = []
+    est = StreamingEstimator(StreamingOptions(selfcal_s=5.0, quality_every_s=3.0))
+    Pipeline(ArraySource(rec), est, [CallbackListener(records.append)]).run()
+    assert est.model_fit["unfit"] == ["knee_r"]
+    assert est.model_fit["knee_hinge_ratio"]["knee_r"] > 0.4 > est.model_fit["knee_hinge_ratio"]["knee_l"]
+    obs = np.array([r.observable for r in records if r.stage == "refined"])
+    right = [i for i, c in enumerate(ANGLE_COLUMNS) if c.endswith("_r")]
+    assert len(obs) > 100 and not obs[:, right].any()
+    assert obs[-200:, ANGLE_COLUMNS.index("knee_flexion_l")].all()  # once its quality is computed
 
 
 def test_refined_matches_live_closely_on_the_same_steps(replay_run):

@@ -46,7 +46,11 @@ def test_qmt_whole_pipeline_runs(qmt_path, tmp_path):
     from kinestream.qmt_import import open_qmt
 
     csv = CsvListener(tmp_path / "qmt.csv")
-    st = Pipeline(open_qmt(qmt_path), StreamingEstimator(), [csv]).run()
+    est = StreamingEstimator()
+    st = Pipeline(open_qmt(qmt_path), est, [csv]).run()
     t, a = read_angle_csv(csv.path)
     assert st.samples == 70000 and len(t) == 10000
     assert np.all(np.diff(t) > 0) and np.all(np.isfinite(a))
+    # its knees fail the hinge test (an orientation-free one too): the data does not fit the body
+    # model, and the estimator says so instead of presenting the angles as trustworthy
+    assert est.model_fit["unfit"] == ["knee_r", "knee_l"]
