@@ -41,6 +41,8 @@ from kinestream.estimator.bodymodel import (
 log = logging.getLogger(__name__)
 
 HIP_VECTORS = ("pelvis>hip_r", "pelvis>hip_l", "thigh_r>hip_r", "thigh_l>hip_l")
+#: The two hip-connected vectors in the pelvis IMU frame (observable only when the pelvis IMU rotates).
+PELVIS_HIP_VECTORS = HIP_VECTORS[:2]
 #: The pelvis right direction is the hip-centre line (paper Eq. 2) unless that line is further than
 #: this from the pelvis hip-flexion axis, deg (then the hip centres were not observable).
 PELVIS_LINE_TOL_DEG = 20.0
@@ -405,13 +407,21 @@ def solve_arrays(t, acc, gyr, priors: StaticPriors | None, known: Statics | None
 
 def priors_from_statics(st: Statics, opts: ModelOptions, hip_sigma: float | None = None,
                         other_sigma: float | None = None, axis_sigma: float | None = None) -> StaticPriors:
-    """Priors centred on known statics: the four hip-connected vectors get ``hip_sigma``."""
+    """Priors centred on known statics: the four hip-connected vectors get ``hip_sigma``.
+
+    When the statics say the hip centres were not located in the pelvis IMU frame (``pelvis_right``
+    set: the pelvis IMU barely rotated, as in a calibration task done standing), the two pelvis→hip
+    vectors are only a starting point and get ``other_sigma`` instead: held tight, a wrong hip centre
+    makes the pelvis rotation accelerate it wrongly in every stride, and the legs' orientations absorb
+    that as a within-stride tilt error.
+    """
     nz = opts.noise
     hs = nz.vector_prior_sigma_calibrated if hip_sigma is None else hip_sigma
     os_ = nz.vector_prior_sigma if other_sigma is None else other_sigma
     ax = nz.axis_prior_sigma_calibrated if axis_sigma is None else axis_sigma
+    tight = set(HIP_VECTORS) if st.pelvis_right is None else set(HIP_VECTORS) - set(PELVIS_HIP_VECTORS)
     return StaticPriors(dict(st.vectors), dict(st.axes),
-                        {n: (hs if n in HIP_VECTORS else os_) for n in st.vectors},
+                        {n: (hs if n in tight else os_) for n in st.vectors},
                         {n: ax for n in st.axes})
 
 
