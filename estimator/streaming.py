@@ -262,7 +262,16 @@ def _project_so3(R: np.ndarray) -> np.ndarray:
 def hip_rotation_rad(R_pelvis: np.ndarray, R_thigh: np.ndarray, M_pelvis: np.ndarray, M_thigh: np.ndarray,
                      sign: float) -> float:
     """Clinical hip rotation (rad) from IMU orientations and anatomical frames (c of R = Rx Ry Rz)."""
-    rel = (R_pelvis @ M_pelvis).T @ (R_thigh @ M_thigh)
+    return _rotation_of(_hip_rel(R_pelvis, R_thigh, M_pelvis, M_thigh), sign)
+
+
+def _hip_rel(R_pelvis, R_thigh, M_pelvis, M_thigh) -> np.ndarray:
+    """Femur anatomical frame in the pelvis anatomical frame, (3, 3)."""
+    return (R_pelvis @ M_pelvis).T @ (R_thigh @ M_thigh)
+
+
+def _rotation_of(rel: np.ndarray, sign: float) -> float:
+    """Clinical rotation (rad): ``sign`` times c of ``rel = Rx(a) Ry(b) Rz(c)``."""
     return sign * math.atan2(-rel[0, 1], rel[0, 0])
 
 
@@ -278,8 +287,8 @@ def hip_rotation_factor(key_pelvis: int, key_thigh: int, M_pelvis: np.ndarray, M
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         Rp = values.atPose3(this.keys()[0]).rotation().matrix()
         Rt = values.atPose3(this.keys()[1]).rotation().matrix()
-        rel = Mp.T @ Rp.T @ Rt @ Mt  # distal anatomical frame in the pelvis frame
-        d = sign * math.atan2(-rel[0, 1], rel[0, 0]) - target_rad
+        rel = _hip_rel(Rp, Rt, Mp, Mt)
+        d = _rotation_of(rel, sign) - target_rad
         e = math.atan2(math.sin(d), math.cos(d))
         if jacobians is not None:
             # psi = atan2(-r01, r00): d psi = (r01 d r00 - r00 d r01) / (r00² + r01²)
@@ -314,8 +323,10 @@ class HipRotationAnchor:
     ``threshold_deg_s``, counted in :attr:`triggers` on each rise).
     """
 
-    def __init__(self, window_s: float = 30.0, threshold_deg_s: float = 0.05, min_s: float = 3.0) -> None:
+    def __init__(self, window_s: float = 30.0, threshold_deg_s: float = 0.05, min_s: float = 3.0,
+                 fit_min_s: float = 10.0) -> None:
         self.window_s, self.threshold, self.min_s = float(window_s), float(threshold_deg_s), float(min_s)
+        self.fit_min_s = min(float(fit_min_s), self.window_s)  # shortest span the trend is fitted over, s
         self._t = {s: collections.deque() for s in ("r", "l")}
         self._v = {s: collections.deque() for s in ("r", "l")}
         self._sum = {"r": 0.0, "l": 0.0}
@@ -348,7 +359,7 @@ class HipRotationAnchor:
             while tq and tq[0] < t_s - self.window_s:
                 tq.popleft()
                 vq.popleft()
-            if tq[-1] - tq[0] < min(10.0, self.window_s):
+            if tq[-1] - tq[0] < self.fit_min_s:
                 continue
             m = float(np.polyfit(np.asarray(tq) - tq[0], np.asarray(vq), 1)[0])
             self.slope_deg_s[side] = m
