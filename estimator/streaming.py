@@ -28,11 +28,15 @@ Phases (:class:`~kinestream.records.CalibrationState`):
    never marginalised; the buffered warm-up keyframes are fed first, so the refined stream covers
    the warm-up too. State ``provisional`` after a self-calibration, ``calibrated`` with known statics
    or once a self-calibration has streamed ``converge_s`` seconds.
-3. **re-anchoring**: every ``reanchor_s`` seconds (and after a numerical failure) the smoother is
-   restarted from its current estimate: statics with priors at their current values (so they adapt
-   slowly instead of freezing as marginal information piles up), every IMU pose of the newest
-   keyframe with a prior (relative headings kept) and the pelvis pose as the gauge. Memory and
-   window size stay bounded however long it runs.
+3. **re-anchoring** (after a re-calibration, and as a safety net after a numerical failure): the
+   smoother is restarted from its current estimate: statics with priors at their current values,
+   every IMU pose of the newest keyframe with a prior (relative headings kept) and the pelvis pose
+   as the gauge. There is no periodic re-anchor: its tight pose priors sit on the newest, not yet
+   smoothed keyframe and froze its relative-heading error in (calibrated s01-home, 60 s period:
+   hip flexion and ankle offsets moved 1.5 deg within 20 s of each re-anchor), and the statics'
+   information does not need a bound (it grows about linearly in all directions; a mounting change
+   is handled by the re-calibration). The window is bounded by the fixed lag and iSAM2 reuses the
+   slots of removed factors, so memory stays flat however long it runs.
 
 Why iSAM2 (IncrementalFixedLagSmoother) and not the batch fixed-lag smoother: each keyframe adds
 ~19 Python ``CustomFactor`` s; the batch smoother relinearises the whole window (≈ 19 × window
@@ -113,7 +117,6 @@ class StreamingOptions:
             offline solve's value) of the residual-drift monitor reported in health.
         hip_drift_sigma_deg: sigma of the soft hip-rotation prior on every keyframe, deg.
         converge_s: streaming time after which a self-calibration counts as ``calibrated``.
-        reanchor_s: restart period of the smoother (bounded information on the statics).
         relinearize_threshold: iSAM2 relinearisation threshold (tangent-space units).
         relinearize_skip: iSAM2 relinearisation check every this many updates.
         extra_iterations: additional iSAM2 updates (no new factors) per keyframe.
@@ -125,6 +128,11 @@ class StreamingOptions:
         velocity_prior_sigma: re-anchor prior on IMU velocities, m/s.
         velocity_gauge_sigma: per-keyframe zero-mean prior on the pelvis velocity, m/s (weak; keeps
             the common-velocity gauge conditioned over a long run).
+        position_gauge_sigma: per-keyframe prior on the pelvis position at its predicted value, m
+            (weak). The body's absolute position is a gauge: without it only the anchor keyframe
+            fixes it, its variance grows with the cube of the time since, and after ~40 s of a 2 s
+            window iSAM2's Cholesky factorisation fails ("indeterminate system"; measured on every
+            recording, the period shrinking with a longer lag).
         entry_tilt_sigma / entry_heading_sigma (rad), entry_position_sigma (m),
         entry_velocity_sigma (m/s): priors on a segment at the keyframe its data return (or first
             arrive), around the initial guess; the joint factors and the following preintegration
@@ -147,7 +155,6 @@ class StreamingOptions:
     hip_drift_window_s: float = 30.0
     hip_drift_threshold_deg_s: float = 0.05
     hip_drift_sigma_deg: float = 8.0
-    reanchor_s: float = 120.0
     live_rate_hz: float = 100.0
     relinearize_threshold: float = 0.2
     relinearize_skip: int = 10
@@ -160,12 +167,19 @@ class StreamingOptions:
     pose_prior_position_sigma: float = 0.02
     velocity_prior_sigma: float = 0.3
     velocity_gauge_sigma: float = 2.0
+    position_gauge_sigma: float = 1.0
     entry_tilt_sigma: float = 0.1
     entry_heading_sigma: float = 0.5
     entry_position_sigma: float = 0.1
     entry_velocity_sigma: float = 1.0
     model: ModelOptions = field(default_factory=ModelOptions)
     recal: recal.RecalibrationOptions = field(default_factory=recal.RecalibrationOptions)
+
+    def __post_init__(self) -> None:
+        if not self.lag_s >= self.marginalize_every_s > 0:
+            raise ValueError(f"lag {self.lag_s} s: the fixed-lag window must be at least one marginalisation "
+                             f"block ({self.marginalize_every_s} s) long, or keyframes leave it before they "
+                             f"are estimated; use a lag of {self.marginalize_every_s} s or more")
 
 
 @dataclass
@@ -436,7 +450,6 @@ class StreamingEstimator:
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
         self._pparams = preintegration_params(self.opts.model.noise, GRAVITY)
         self._k = -1
-        self._anchor_t = math.nan
         self._stream_t0 = math.nan
         self._last_quality_t = -math.inf
         self._std_deg = np.full(18, np.nan)
@@ -1006,6 +1019,7 @@ class StreamingEstimator:
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(self.opts.relinearize_threshold)
         p.relinearizeSkip = self.opts.relinearize_skip
+        p.findUnusedFactorSlots = True  # removed factors' slots are reused: the graph stays bounded
         self._smoother = gtsam.IncrementalFixedLagSmoother(self.opts.lag_s, p)
 
     def _static_keys(self) -> list[int]:
@@ -1030,7 +1044,6 @@ class StreamingEstimator:
         first = self._smoother is None or (k > 0 and not self._kfs)
         if self._smoother is None:
             self._new_smoother()
-            self._anchor_t = step.t_s
         # initial guess: previous correction applied to the fused orientation
         D = self._warm_D.get(id(step)) if self._warm_D else None
         if D is None:
@@ -1076,11 +1089,14 @@ class StreamingEstimator:
                         math.radians(self.drift.target_deg[side]),
                         math.radians(self.opts.hip_drift_sigma_deg)))
                     self.drift_factors += 1
-        # weak prior on the pelvis velocity: the common velocity of all IMUs is a gauge that only the
-        # first keyframe's prior fixes; without it the window becomes ill-conditioned after a while
+        # weak priors on the pelvis velocity and position: the common velocity and position of all
+        # IMUs are gauges that only the anchor keyframe's priors fix; without them the window
+        # becomes ill-conditioned after a while (see ``position_gauge_sigma``)
         if "pelvis" in present:
             graph.add(gtsam.PriorFactorVector(K.vel("pelvis", k), np.zeros(3),
                                               iso(3, self.opts.velocity_gauge_sigma)))
+            graph.add(gtsam.PoseTranslationPrior3D(K.pose("pelvis", k), pos["pelvis"][0] + shift,
+                                                   iso(3, self.opts.position_gauge_sigma)))
         if first:
             self._add_anchor(graph, values, k, v_prev, present, entering)
         else:
@@ -1123,8 +1139,6 @@ class StreamingEstimator:
                 self.state = CalibrationState.CALIBRATED
                 self._calibrated_names = set()
                 log.info("self-calibration converged at %.1f s", step.t_s)
-        if step.t_s - self._anchor_t >= self.opts.reanchor_s:
-            out += self._restart(step)
         return out
 
     def _add_imu_factors(self, graph, prev: _Keyframe, idx: int, k: int) -> None:
@@ -1264,7 +1278,6 @@ class StreamingEstimator:
             out += self._refine_up_to(kf)
         self._kfs.clear()
         self._new_smoother()
-        self._anchor_t = step.t_s
         if out_kfs:
             self._D_init = out_kfs[-1].D
         return out

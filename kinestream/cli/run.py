@@ -121,7 +121,10 @@ def run_command(
         if state_dir is None:
             state_dir = cfg.estimator.state_dir
     store = StateStore(state_dir) if state_dir is not None else None
-    opts = StreamingOptions(selfcal_s=selfcal_s, init_s=init_s, lag_s=lag_s, hip_drift=hip_drift)
+    try:
+        opts = StreamingOptions(selfcal_s=selfcal_s, init_s=init_s, lag_s=lag_s, hip_drift=hip_drift)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--lag-s") from None
     statics, foot, cal_state = None, None, CalibrationState.CALIBRATED
     saved = store.load() if store is not None else None
     if calibration is not None:

@@ -156,3 +156,27 @@ def test_state_store_round_trip_and_corrupt_file(tmp_path):
     assert not list((tmp_path / "st").glob("*.tmp"))
     store.path.write_text("{ not json")
     assert store.load() is None
+
+
+def test_the_window_stays_conditioned_without_periodic_restarts(tmp_path):
+    """The body's absolute position is a gauge: anchored only at the first keyframe, its variance
+    grows until iSAM2's factorisation fails ("indeterminate system"; with a 3 s lag about 11 s after
+    the anchor, with 2 s about 42 s). The per-keyframe position gauge prior keeps the window
+    conditioned: a 24 s walk streams without a numerical failure or a restart."""
+    from kinestream.estimator.streaming import StreamingEstimator, StreamingOptions
+    from kinestream.pipeline import Pipeline
+    from kinestream.sim import simulate, write_recording
+    from kinestream.sources import open_recording
+
+    write_recording(simulate("treadmill", 24.0, seed=4), tmp_path)
+    est = StreamingEstimator(StreamingOptions(selfcal_s=5.0, lag_s=3.0, quality_every_s=3.0))
+    Pipeline(open_recording(tmp_path / "recording.kcap"), est, []).run()
+    assert est.updates > 150
+    assert est.failures == 0 and est.restarts == 0
+
+
+def test_a_lag_shorter_than_a_marginalisation_block_is_refused():
+    from kinestream.estimator.streaming import StreamingOptions
+
+    with pytest.raises(ValueError, match="at least one marginalisation block"):
+        StreamingOptions(lag_s=1.5, marginalize_every_s=2.0)
