@@ -20,7 +20,7 @@ Layout (see ``deploy/example.toml``)::
 
     [output]                       # csv / mot / capture paths, rate_hz (Hz; absent = pelvis IMU rate)
     [zenoh]                        # raw table, validated by kinestream.zenoh_io (``zenoh_validator``)
-    [estimator]                    # window_s (s), keyframe_every (samples), calibration, state_dir
+    [estimator]                    # lag_s (s), keyframe_rate_hz, calibration, state_dir
 
 Rules, each violation a one-line :class:`~kinestream.errors.ConfigError` naming the file, the key
 and the fix:
@@ -66,7 +66,7 @@ _TOP_KEYS = ("box_id", "ports", "output", "zenoh", "estimator")
 _XBUS_KEYS = ("name", "path", "protocol", "baud", "segment", "output_rate_hz")
 _KHUB_KEYS = ("name", "path", "protocol", "baud", "sensors")
 _OUTPUT_KEYS = ("csv", "mot", "capture", "rate_hz")
-_ESTIMATOR_KEYS = ("window_s", "keyframe_every", "calibration", "state_dir")
+_ESTIMATOR_KEYS = ("lag_s", "keyframe_rate_hz", "calibration", "state_dir")
 
 
 @dataclass(frozen=True)
@@ -132,14 +132,14 @@ class EstimatorConfig:
     """Estimator settings.
 
     Attributes:
-        window_s: fixed-lag smoother window, s.
-        keyframe_every: one body-model keyframe every this many pelvis samples.
+        lag_s: fixed-lag window of the streaming smoother, s (``kinestream run --lag-s`` overrides it).
+        keyframe_rate_hz: body-model keyframes per second.
         calibration: calibration file to start from, or ``None`` (self-calibrate).
         state_dir: folder for persisted estimator state (calibration updates, checkpoints).
     """
 
-    window_s: float = 3.0
-    keyframe_every: int = 10
+    lag_s: float = 2.0
+    keyframe_rate_hz: float = 10.0
     calibration: Path | None = None
     state_dir: Path = Path("state")
 
@@ -327,8 +327,8 @@ def _parse_estimator(ctx: _Ctx, table: Any, base: Path) -> EstimatorConfig:
         raise ctx.error("estimator", "expected a table", "write it as an [estimator] table")
     ctx.check_keys(table, _ESTIMATOR_KEYS, "estimator")
     return EstimatorConfig(
-        window_s=_positive(ctx, table, "window_s", "estimator", 3.0, integer=False),
-        keyframe_every=_positive(ctx, table, "keyframe_every", "estimator", 10, integer=True),
+        lag_s=_positive(ctx, table, "lag_s", "estimator", 2.0, integer=False),
+        keyframe_rate_hz=_positive(ctx, table, "keyframe_rate_hz", "estimator", 10.0, integer=False),
         calibration=_path(ctx, table, "calibration", "estimator", base),
         state_dir=_path(ctx, table, "state_dir", "estimator", base) or base / "state",
     )

@@ -43,7 +43,7 @@ def test_example_config_loads_and_its_zenoh_table_is_valid():
     z = ZenohSettings.from_table(cfg.zenoh_table, cfg.box_id)
     assert (z.mode, z.listen, z.multicast_scouting, z.prefix) == (
         "router", ["tcp/127.0.0.1:7447"], False, "kinestream")
-    assert cfg.estimator.window_s == 3.0 and cfg.estimator.keyframe_every == 10
+    assert cfg.estimator.lag_s == 2.0 and cfg.estimator.keyframe_rate_hz == 10.0
     assert cfg.output.csv == EXAMPLE.parent / "angles.csv"
     assert cfg.output.rate_hz == 100.0
     # zenoh_table is a copy: changing it does not change the configuration.
@@ -100,8 +100,8 @@ def test_missing_segments_warn_but_load(tmp_path, caplog):
         ('box_id = "b1"\n[[ports]]\nname = "hub0"\npath = "/dev/x"\nprotocol = "khub"\n'
          'sensors = { 0 = "pelvis" }\noutput_rate_hz = 100\n',
          ["ports[0].output_rate_hz: unknown key", "valid keys here: name, path, protocol, baud, sensors"]),
-        (_seven() + '[estimator]\nwindow = 2.0\n',
-         ["estimator.window: unknown key", "did you mean 'window_s'?"]),
+        (_seven() + '[estimator]\nlag = 2.0\n',
+         ["estimator.lag: unknown key", "did you mean 'lag_s'?"]),
         ('box_id = "b1"\n[[ports]]\npath = "/dev/x"\nprotocol = "xbuss"\nsegment = "pelvis"\n',
          ["ports[0].protocol: unknown protocol 'xbuss'", "did you mean 'xbus'?", "xbus, khub"]),
         ('box_id = "b1"\n' + _xbus("pelvis", "/dev/ttyUSB0") + _xbus("thigh_r", "/dev/ttyUSB0"),

@@ -64,6 +64,20 @@ class _Paced:
         self.src.close()
 
 
+def streaming_options(cfg, lag_s: float | None, **settings):
+    """Streaming options of a run: the box configuration's ``[estimator]`` lag and keyframe rate
+    (``cfg`` None for a recording), ``lag_s`` (``--lag-s``) over the configured lag, then
+    ``settings``. Raises ValueError for an inconsistent combination (names the setting)."""
+    from kinestream.estimator.streaming import StreamingOptions
+
+    tuning = {}
+    if cfg is not None:
+        tuning = {"lag_s": cfg.estimator.lag_s, "keyframe_rate_hz": cfg.estimator.keyframe_rate_hz}
+    if lag_s is not None:
+        tuning["lag_s"] = lag_s
+    return StreamingOptions(**tuning, **settings)
+
+
 def _configuration_doc(source: Path, cfg, calibration: Path | None, opts) -> dict:
     """What the box runs with, answered under ``config`` by the Zenoh ``state/config`` query (the
     publisher adds the box id and the Zenoh settings)."""
@@ -92,12 +106,13 @@ def run_command(
     selfcal_s: float = typer.Option(30.0, "--selfcal-s", help="Self-calibration batch length, s."),
     init_s: float = typer.Option(5.0, "--init-s",
                                  help="Warm-up with a calibration or saved state (heading alignment), s."),
-    lag_s: float = typer.Option(2.0, "--lag-s", help="Fixed-lag window, s."),
+    lag_s: float | None = typer.Option(None, "--lag-s",
+                                       help="Fixed-lag window, s (default: the configuration's, else 2)."),
     hip_drift: bool = typer.Option(True, "--hip-drift/--no-hip-drift",
                                    help="Streaming hip I/E drift detector + soft factor."),
 ) -> None:
     """Estimate joint angles from live ports or a recording, continuously."""
-    from kinestream.estimator.streaming import StreamingEstimator, StreamingOptions, statics_from_doc
+    from kinestream.estimator.streaming import StreamingEstimator, statics_from_doc
     from kinestream.listeners import CsvListener, ZenohListener
     from kinestream.pacing import parse_speed
     from kinestream.pipeline import Pipeline
@@ -122,7 +137,7 @@ def run_command(
             state_dir = cfg.estimator.state_dir
     store = StateStore(state_dir) if state_dir is not None else None
     try:
-        opts = StreamingOptions(selfcal_s=selfcal_s, init_s=init_s, lag_s=lag_s, hip_drift=hip_drift)
+        opts = streaming_options(cfg, lag_s, selfcal_s=selfcal_s, init_s=init_s, hip_drift=hip_drift)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--lag-s") from None
     statics, foot, cal_state = None, None, CalibrationState.CALIBRATED

@@ -167,3 +167,20 @@ def test_publishes_live_and_health_over_unix_socket(sim_treadmill, tmp_path):
     assert config and config[0]["box"] == "boxtest"
     run_cfg = config[0]["config"]
     assert run_cfg["source"].endswith("recording.kcap") and run_cfg["streaming"]["lag_s"] > 0
+
+
+def test_the_box_configuration_sets_the_smoother_lag_and_keyframe_rate(tmp_path):
+    """[estimator] lag_s / keyframe_rate_hz reach the streaming estimator; --lag-s overrides the lag;
+    a recording (no configuration) keeps the defaults."""
+    from kinestream.cli.run import streaming_options
+    from kinestream.config import load_config
+
+    example = Path(__file__).resolve().parents[2] / "deploy" / "example.toml"
+    text = example.read_text().replace("lag_s = 2.0", "lag_s = 4.0").replace(
+        "keyframe_rate_hz = 10.0", "keyframe_rate_hz = 5.0")
+    (tmp_path / "box.toml").write_text(text)
+    cfg = load_config(tmp_path / "box.toml")
+    opts = streaming_options(cfg, None, selfcal_s=20.0)
+    assert (opts.lag_s, opts.keyframe_rate_hz, opts.selfcal_s) == (4.0, 5.0, 20.0)
+    assert streaming_options(cfg, 3.0).lag_s == 3.0
+    assert streaming_options(None, None).lag_s == 2.0
