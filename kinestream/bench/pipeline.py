@@ -176,8 +176,9 @@ def main(argv: list[str]) -> int:
         print("(latency windows hold the newest 2000 records, i.e. the end of the run, after the warm-up)")
     if "home" in args.sections:
         from kinestream.sim import simulate, write_recording
+        from kinestream.sim.simulator import MAX_DURATION_S
 
-        dur = min(1800.0, args.home_min * 60.0)
+        dur = min(MAX_DURATION_S, args.home_min * 60.0)
         with tempfile.TemporaryDirectory(prefix="ks_home") as d:
             t0 = time.perf_counter()
             sim = simulate("home", dur, seed=11, subject_seed=1)

@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 
 PROTOCOLS: tuple[str, ...] = ("xbus", "khub")
 MIN_RATE_HZ, MAX_RATE_HZ = 60.0, 400.0
-MAX_DURATION_S = 1800.0  #: longer runs: replay a capture in a loop (memory grows with duration)
+MAX_DURATION_S = 3600.0  #: longer runs: replay a capture in a loop (memory grows with duration)
 
 #: segment -> parent segment (the pelvis has none)
 PARENT: dict[str, str | None] = {
@@ -318,7 +318,7 @@ def simulate(
 
     Args:
         kind: ``treadmill``, ``home`` or ``calibration``.
-        duration_s: length of the pelvis stream, s (1-1800; about 1 GB of memory per 1000 s at 200 Hz).
+        duration_s: length of the pelvis stream, s (1-3600; about 1 GB of memory per 1000 s at 200 Hz).
         seed: motion, clock and sensor-noise seed.
         subject_seed: anthropometry/mounting seed (defaults to ``seed``); the same subject seed
             gives the same subject for every motion.
