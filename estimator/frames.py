@@ -8,6 +8,8 @@ x, y, z axes written in IMU coordinates), so the anatomical frame in nav is ``R_
 * thigh: x = knee axis (thigh frame, pointing right), z = hip centre − knee centre, y = z × x,
   z re-orthogonalised (axis master: the flexion axis is kept exactly).
 * shank: x = knee axis (shank frame), z = knee centre − ankle centre, axis master.
+  For a knee that does not move like a hinge the knee axis is poorly determined and the long axis
+  (joint centres, identified from accelerations) is kept exactly instead (:func:`frame_long_axis_master`).
 * foot: no standing pose is needed: the foot frame is the shank frame carried by the *mean* relative
   shank→foot orientation of the recording, so the ankle angles are measured from the mean foot pose
   (offsets are removed; relative angles keep their axes).
@@ -33,6 +35,13 @@ def frame_axis_master(x_axis, z_dir) -> np.ndarray:
     y = _unit(np.cross(_unit(z_dir), x))
     z = np.cross(x, y)
     return np.column_stack([x, y, z])
+
+
+def frame_long_axis_master(x_dir, z_axis) -> np.ndarray:
+    """M (3×3, columns x, y, z in IMU coordinates) with z exact and x the closest direction ⟂ z."""
+    z = _unit(z_axis)
+    y = _unit(np.cross(z, _unit(x_dir)))
+    return np.column_stack([np.cross(y, z), y, z])
 
 
 def pelvis_frame(s_hip_r, s_hip_l, up) -> np.ndarray:

@@ -111,10 +111,11 @@ def _signals(t, R, acc, gyr, rate_hz, step) -> _Signals:
 
 
 def init_joint(prox: _Signals, dist: _Signals,
-               known: tuple[np.ndarray, np.ndarray] | None = None) -> JointInit:
+               known: tuple[np.ndarray, np.ndarray] | None = None, drift: bool = True) -> JointInit:
     """Relative heading (ψ0, ψ̇) of the distal IMU and both joint-centre vectors (step 1).
 
-    With ``known`` (s_P, s_D) from a calibration only the heading is estimated.
+    With ``known`` (s_P, s_D) from a calibration only the heading is estimated. With ``drift``
+    false the heading is held constant over the window (ψ̇ = 0).
     """
     t0 = prox.t[0]
     tt = prox.t - t0
@@ -133,14 +134,19 @@ def init_joint(prox: _Signals, dist: _Signals,
             return (a_p - a_d).ravel()
         return np.concatenate([(a_p - a_d).ravel(), VECTOR_PULL * x[2:8]])
 
+    def fit(y):  # y: the unknowns, without ψ̇ when the heading is held
+        return residual(y if drift else np.insert(y, 1, 0.0))
+
     best = None
     for psi0 in HEADING_GRID:
-        x0 = np.zeros(8 if known is None else 2)
+        x0 = np.zeros((8 if known is None else 2) - (0 if drift else 1))
         x0[0] = psi0
-        sol = least_squares(residual, x0, method="lm", max_nfev=400)
+        sol = least_squares(fit, x0, method="lm", max_nfev=400)
         if best is None or sol.cost < best.cost:
             best = sol
-    x = best.x if known is None else np.concatenate([best.x, known[0], known[1]])
+    x = best.x if drift else np.insert(best.x, 1, 0.0)
+    if known is not None:
+        x = np.concatenate([x, known[0], known[1]])
     n = len(tt)
     rms = float(np.sqrt(2.0 * best.cost / (3 * n)))
     psi0 = float(np.arctan2(np.sin(x[0]), np.cos(x[0])))
@@ -170,7 +176,7 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
                R_fused: dict[str, np.ndarray], rate_hz: float,
                vectors_known: dict[str, np.ndarray] | None = None,
                axes_known: dict[str, np.ndarray] | None = None,
-               absent: frozenset[str] = frozenset()) -> BodyInit:
+               absent: frozenset[str] = frozenset(), drift: bool = True) -> BodyInit:
     """Heading-align all IMUs and identify vectors and axes (steps 1–3 of the module docstring).
 
     Args:
@@ -183,6 +189,7 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
         absent: segments without data (their arrays are ignored). The joints they belong to are
             not identified; their vectors and axes get the placeholders of :func:`fill_unidentified`
             and the absent IMUs keep their fused orientations (no heading alignment).
+        drift: estimate a linear drift of each relative heading over the window (else constant).
     """
     step = max(1, int(round(rate_hz / INIT_RATE_HZ)))
     R = {seg: np.array(R_fused[seg]) for seg in R_fused}
@@ -200,7 +207,7 @@ def initialise(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.nd
             kn = None
             if vectors_known and vp in vectors_known and vd in vectors_known:
                 kn = (np.asarray(vectors_known[vp], float), np.asarray(vectors_known[vd], float))
-            ji = init_joint(sp, sd, kn)
+            ji = init_joint(sp, sd, kn, drift)
             R[d_seg] = rot_z(ji.psi0_rad + ji.psi_rate_rad_s * (t_s - t_s[0])) @ R[d_seg]
             sd = _signals(t_s, R[d_seg], acc[d_seg], gyr[d_seg], rate_hz, step)
             ji.axis_prox, ji.axis_dist, ji.axis_ratio = hinge_axes(sp, sd)
