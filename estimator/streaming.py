@@ -399,6 +399,13 @@ class HipRotationAnchor:
 #: test as badly as a left thigh paired with a right shank.
 KNEE_HINGE_MAX_RATIO = 0.4
 
+#: The shared hip flexion axis of the pelvis IMU (the principal direction of both hips' relative
+#: rates) defines the pelvis right axis of a self-calibration only if at least one hip's relative
+#: rate over the warm-up has a dominant axis: second/first singular value at most this. Simulated
+#: walking gives 0.33-0.40; in the qmt full-body warm-up (seated, legs swinging) the hips give
+#: 0.63-0.74 and that axis lies 74° from the hip-centre line, which is then used instead.
+HIP_AXIS_MAX_RATIO = 0.5
+
 
 # ------------------------------------------------------------------------------------ the estimator
 @dataclass
@@ -472,6 +479,12 @@ class StreamingEstimator:
         self._absent_at_start: frozenset[str] = frozenset()
         self._nan_cols = np.zeros(18, dtype=bool)
         self._doubtful_cols = np.zeros(18, dtype=bool)
+        # joints of the legs that fail the model fit: angles from the fused orientations, carried by
+        # the warm-up identification's heading corrections (SEGMENTS order) in the anatomical frames
+        # of the identification, not from the smoother's orientations and statics
+        self._fused_cols = np.zeros(18, dtype=bool)
+        self._D_fused = np.broadcast_to(np.eye(3), (_NSEG, 3, 3)).copy()
+        self._M_fused: np.ndarray | None = None
         #: warm-up data against the body model: knee hinge ratios and the knees that failed
         self.model_fit: dict = {"knee_hinge_ratio": {}, "unfit": []}
         self._last_present: frozenset[str] = frozenset(SEGMENTS)
@@ -490,6 +503,7 @@ class StreamingEstimator:
         self._recal_cols = np.zeros(18, dtype=bool)  # flagged not observable by the above
         self._recalibrated = False
         self._pelvis_recalibrated = False
+        self._hip_axis_defined = True  # whether the warm-up's hips had a dominant rotation axis
         self._calibrated_names: set[str] = set()  # statics still calibrated while others are re-identified
         self.recalibrations = 0
         self.mounting_checks = 0
@@ -613,6 +627,8 @@ class StreamingEstimator:
                              absent=absent)
         self._set_unpublished(absent)
         self._check_model_fit(bi)
+        hip_ratios = [j.axis_ratio for k, j in bi.joints.items() if k.startswith("hip_")]
+        self._hip_axis_defined = not hip_ratios or min(hip_ratios) <= HIP_AXIS_MAX_RATIO
         if known is not None and known.pelvis_up is not None:
             pelvis_up = np.asarray(known.pelvis_up, float)
         elif "pelvis" in absent:
@@ -645,6 +661,13 @@ class StreamingEstimator:
         self._D_live = np.stack([bi.R[seg][-1] @ Rf[seg][-1].T for seg in SEGMENTS])
         self._R_last = np.stack([bi.R[seg][-1] for seg in SEGMENTS])
         self._update_M()
+        if self._fused_cols.any():
+            # the smoother will not correct these legs' headings: the warm-up's drift estimate would
+            # be extrapolated for ever, so they are identified again with constant relative headings
+            held = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors,
+                                   axes_known, absent=absent, drift=False)
+            self._D_fused = np.stack([held.R[seg][-1] @ Rf[seg][-1].T for seg in SEGMENTS])
+            self._M_fused = self._held_frames(held, pelvis_up)
         self.warmup_runtime_s = time.perf_counter() - t0
         log.info("warm-up over %.1f s of data (%s): %.2f s", t[-1] - t[0], self.state.value,
                  self.warmup_runtime_s)
@@ -702,8 +725,18 @@ class StreamingEstimator:
 
     def _check_model_fit(self, bi: init.BodyInit) -> None:
         """Knees that did not move like hinges during the warm-up: their leg's joints are flagged not
-        observable (the body model does not describe that data) and named in :attr:`model_fit`."""
+        observable (the body model does not describe that data) and named in :attr:`model_fit`.
+
+        The smoother's hinge and joint-centre factors then pull that leg's orientations (and through
+        the hips the pelvis') toward a model the data violate. On the qmt full-body recording
+        (relative rate ratio 0.69-0.71) its refined angles span ±180° (relative RMSE 20-120° against
+        the angles of the file's own segment orientations), while the fused orientations with the
+        warm-up's heading corrections stay within 4-16°. So that leg's joints (hip, knee, ankle) are
+        computed from the fused orientations of its IMUs and the pelvis IMU, carried by the warm-up
+        identification's heading corrections, with the identified anatomical frames.
+        """
         self.model_fit = {"knee_hinge_ratio": {}, "unfit": []}
+        self._fused_cols = np.zeros(18, dtype=bool)
         for side in ("r", "l"):
             j = bi.joints.get(f"knee_{side}")
             if j is None or not math.isfinite(j.axis_ratio):
@@ -721,6 +754,33 @@ class StreamingEstimator:
             for joint in JOINTS:
                 if joint.side == side:
                     self._doubtful_cols[joint_slice(joint)] = True
+                    self._fused_cols[joint_slice(joint)] = True
+
+    def _held_frames(self, bi: init.BodyInit, pelvis_up: np.ndarray) -> np.ndarray:
+        """(7, 3, 3) anatomical frames for the joints of legs that fail the model fit.
+
+        As :meth:`_frames` from the identification ``bi`` (made with constant relative headings),
+        except for such a leg: the identified knee axes assume the hinge the data
+        violate (qmt full-body: 28-41° from the file's own segment axes, the joint-centre lines
+        7-19°). The thigh frame keeps its long axis (joint-centre line) exactly and takes the thigh's
+        knee axis only as the direction of x; the shank frame keeps its long axis and takes as x the
+        thigh's x carried into the shank IMU at the mean relative orientation of the warm-up (one
+        knee axis for both segments, so knee rotation is measured from the mean pose, not from the
+        disagreement of two poorly determined axes); the foot frame follows that shank frame.
+        """
+        R_end = np.stack([bi.R[seg][-1] for seg in SEGMENTS])
+        v, ax = bi.vectors, bi.axes
+        M = self._frames(v, ax, pelvis_up, R_end, self._foot_M)
+        for knee in self.model_fit["unfit"]:
+            s = knee[-1]
+            th, sh, ft = _SEG_INDEX[f"thigh_{s}"], _SEG_INDEX[f"shank_{s}"], _SEG_INDEX[f"foot_{s}"]
+            M[th] = frames.frame_long_axis_master(ax[f"knee_{s}@thigh_{s}"],
+                                                  v[f"thigh_{s}>hip_{s}"] - v[f"thigh_{s}>knee_{s}"])
+            R_st = frames.mean_rotation(np.swapaxes(bi.R[f"shank_{s}"], 1, 2) @ bi.R[f"thigh_{s}"])
+            M[sh] = frames.frame_long_axis_master(R_st @ M[th][:, 0],
+                                                  v[f"shank_{s}>knee_{s}"] - v[f"shank_{s}>ankle_{s}"])
+            M[ft] = frames.foot_frame(bi.R[f"shank_{s}"], M[sh], bi.R[f"foot_{s}"])
+        return M
 
     def _publishable(self, t_s: float, angles: np.ndarray, std: np.ndarray, missing: tuple[str, ...],
                      stage: str) -> JointAngles:
@@ -907,6 +967,9 @@ class StreamingEstimator:
             D[i] = _project_so3(D[0] @ idf.R_end[i] @ idf.R_fused_end[i].T)
         self._D_init = D
         self._D_live = D.copy()
+        for seg in changed - {"pelvis"}:
+            i = _SEG_INDEX[seg]
+            self._D_fused[i] = _project_so3(self._D_fused[0] @ idf.R_end[i] @ idf.R_fused_end[i].T)
         self._R_last = D @ idf.R_fused_end  # (the pelvis axis sign cue of _update_M reads it)
         p = self._priors
         vs = dict(p.vector_sigma)
@@ -941,33 +1004,43 @@ class StreamingEstimator:
 
     def _update_M(self) -> None:
         st = self._statics
+        self._M = self._frames(st.vectors, st.axes, st.pelvis_up, self._R_last, self._foot_M)
+
+    def _frames(self, vectors: dict, axes: dict, pelvis_up: np.ndarray, R_last: np.ndarray | None,
+                foot_M: dict[str, np.ndarray]) -> np.ndarray:
+        """(7, 3, 3) anatomical frames (SEGMENTS order) from static vectors and axes, the pelvis up
+        direction, the newest orientation estimates R_last (7, 3, 3, IMU→nav) and the foot frames."""
         right = None
-        if "hip@pelvis" in st.axes and self._pelvis_right_from_hip_axis(st):
-            right = np.asarray(st.axes["hip@pelvis"], float)
+        if "hip@pelvis" in axes and self._pelvis_right_from_hip_axis(vectors, axes):
+            right = np.asarray(axes["hip@pelvis"], float)
             # its sign from the knee axes (which point right by the flexion cue) seen in the pelvis
             # frame at the newest orientation estimate: the hip axis' own sign is not reliable
-            R = self._R_last
+            R = R_last
             if R is not None:
-                cue = sum(R[0].T @ R[_SEG_INDEX[f"thigh_{s}"]] @ st.axes[f"knee_{s}@thigh_{s}"] for s in "rl"
+                cue = sum(R[0].T @ R[_SEG_INDEX[f"thigh_{s}"]] @ axes[f"knee_{s}@thigh_{s}"] for s in "rl"
                           if f"thigh_{s}" not in self._absent_at_start)
                 if float(cue @ right) < 0:
                     right = -right
-        M = frames.static_frames(st.vectors, st.axes, st.pelvis_up, pelvis_right=right)
-        M.update(self._foot_M)
-        self._M = np.stack([M[s] for s in SEGMENTS])
+        M = frames.static_frames(vectors, axes, pelvis_up, pelvis_right=right)
+        M.update(foot_M)
+        return np.stack([M[s] for s in SEGMENTS])
 
-    def _pelvis_right_from_hip_axis(self, st: Statics) -> bool:
+    def _pelvis_right_from_hip_axis(self, vectors: dict, axes: dict) -> bool:
         """Whether the pelvis right axis must come from the shared hip flexion axis.
 
-        Self-calibrated from ordinary walking, the hip centres are not identifiable (paper §2); a
-        calibration whose pelvis IMU barely rotated says so (``pelvis_right`` set); otherwise the
-        hip-centre line is used unless it is far from the hip axis (the same rule as the offline solve).
+        Self-calibrated from ordinary walking, the hip centres are not identifiable (paper §2), so the
+        hip axis is used, unless neither hip had a dominant rotation axis during the warm-up
+        (:data:`HIP_AXIS_MAX_RATIO`): then that axis is not the flexion axis and the hip-centre line
+        is the better estimate. A calibration whose pelvis IMU barely rotated says so (``pelvis_right``
+        set); otherwise the hip-centre line is used unless it is far from the hip axis (the same rule
+        as the offline solve).
         """
-        if (self.known is None or self._pelvis_recalibrated
-                or getattr(self.known, "pelvis_right", None) is not None):
+        if self.known is None:
+            return self._hip_axis_defined
+        if self._pelvis_recalibrated or getattr(self.known, "pelvis_right", None) is not None:
             return True
-        line = np.asarray(st.vectors["pelvis>hip_r"], float) - np.asarray(st.vectors["pelvis>hip_l"], float)
-        k = np.asarray(st.axes["hip@pelvis"], float)
+        line = np.asarray(vectors["pelvis>hip_r"], float) - np.asarray(vectors["pelvis>hip_l"], float)
+        k = np.asarray(axes["hip@pelvis"], float)
         cos = abs(float(line @ k)) / max(float(np.linalg.norm(line) * np.linalg.norm(k)), 1e-12)
         return bool(np.degrees(np.arccos(min(cos, 1.0))) > PELVIS_LINE_TOL_DEG)
 
@@ -983,10 +1056,18 @@ class StreamingEstimator:
             out += self._keyframe(step, idx)
         if idx % self._live_every == 0:
             self._push_relw(step)
-            R = self._D_live @ step.R_fused
-            a = angles_deg(R[None], self._M)[0]
+            a = self._angles(self._D_live[None], step.R_fused[None])[0]
             out.append(self._publishable(step.t_s, a, self._std_deg.copy(), step.missing, "live"))
         return out
+
+    def _angles(self, D: np.ndarray, R_fused: np.ndarray) -> np.ndarray:
+        """(N, 18) angles, degrees, of fused orientations R_fused (N, 7, 3, 3) under corrections D
+        (N, 7, 3, 3); the joints of legs that fail the model fit under the warm-up's corrections."""
+        a = angles_deg(D @ R_fused, self._M)
+        if self._fused_cols.any():
+            held = angles_deg(self._D_fused[None] @ R_fused, self._M_fused)
+            a[:, self._fused_cols] = held[:, self._fused_cols]
+        return a
 
     def _push_relw(self, step: GridStep) -> None:
         """Relative angular velocity of each joint (distal IMU frame), for the observability test."""
@@ -1396,8 +1477,7 @@ class StreamingEstimator:
     def _refined_angles(self, steps, D_a, D_b, t_a, t_b) -> list[JointAngles]:
         t = np.array([s.t_s for s in steps])
         D = _rel_correction(D_a, D_b, t_a, t_b, t)
-        Rf = np.stack([s.R_fused for s in steps])
-        a = angles_deg(D @ Rf, self._M)
+        a = self._angles(D, np.stack([s.R_fused for s in steps]))
         return [self._publishable(float(t[i]), a[i], self._std_deg.copy(), steps[i].missing, "refined")
                 for i in range(len(steps))]
 
