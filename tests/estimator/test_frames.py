@@ -113,3 +113,19 @@ def test_mean_up_from_specific_force():
     up /= np.linalg.norm(up)
     acc = 9.81 * up + np.random.default_rng(0).normal(scale=0.3, size=(500, 3))
     np.testing.assert_allclose(frames.mean_up(acc), up, atol=0.01)
+
+
+def test_frame_long_axis_master_keeps_z_exactly():
+    x_dir, z_axis = np.array([1.0, 0.3, 0.4]), np.array([0.1, -0.2, 1.0])
+    M = frames.frame_long_axis_master(x_dir, z_axis)
+    np.testing.assert_allclose(M.T @ M, np.eye(3), atol=1e-12)
+    assert np.linalg.det(M) == pytest.approx(1.0)
+    np.testing.assert_allclose(M[:, 2], z_axis / np.linalg.norm(z_axis), atol=1e-12)
+    # x is the given direction made orthogonal to z (in the plane of x_dir and z, along x_dir)
+    assert M[:, 0] @ x_dir > 0
+    assert abs(np.linalg.det(np.column_stack([M[:, 0], M[:, 2], x_dir]))) < 1e-12
+    # with x_dir already orthogonal to z both master rules give the same frame
+    x_perp = np.cross(z_axis, [0.0, 1.0, 0.0])
+    np.testing.assert_allclose(M_ := frames.frame_long_axis_master(x_perp, z_axis),
+                               frames.frame_axis_master(x_perp, z_axis), atol=1e-12)
+    assert M_[:, 0] @ x_perp > 0

@@ -1,13 +1,26 @@
-"""Real 7-IMU data (qmt full-body example, no truth): importer and a whole-pipeline smoke run."""
+"""Real 7-IMU data (qmt full-body example, no truth): importer and a whole-pipeline run whose
+angles stay within physiological ranges."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from kinestream.conventions import SEGMENTS
+from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
 from kinestream.errors import RecordingError
 from kinestream.qmt_import import load_qmt
+
+#: Per DOF, bounds (deg) on the 1st and 99th percentile of the qmt recording's refined angles:
+#: the physiological range (hip flexion -30..130, adduction -45..45, rotation -60..60; knee flexion
+#: -15..160, adduction -45..45, rotation -60..60; ankle -60..60), narrowed to what the pipeline
+#: achieves on that recording plus a margin of about 10°. Achieved, right / left: hip 0..80 / -4..78,
+#: -2..26 / -2..25, -20..18 / 7..50; knee 2..113 / 1..105, -19..31 / -18..42, -32..19 / -34..16;
+#: ankle -18..25 / -13..21, -24..11 / -17..8, -17..22 / -15..20.
+QMT_BOUNDS_DEG = {
+    "hip_flexion": (-15.0, 90.0), "hip_adduction": (-15.0, 35.0), "hip_rotation": (-30.0, 60.0),
+    "knee_flexion": (-10.0, 125.0), "knee_adduction": (-30.0, 45.0), "knee_rotation": (-45.0, 30.0),
+    "ankle_dorsiflexion": (-30.0, 35.0), "ankle_inversion": (-35.0, 20.0), "ankle_rotation": (-30.0, 30.0),
+}
 
 
 @pytest.fixture(scope="module")
@@ -54,3 +67,8 @@ def test_qmt_whole_pipeline_runs(qmt_path, tmp_path):
     # its knees fail the hinge test (an orientation-free one too): the data does not fit the body
     # model, and the estimator says so instead of presenting the angles as trustworthy
     assert est.model_fit["unfit"] == ["knee_r", "knee_l"]
+    # ... and still gives physiological angles (1st-99th percentile inside the bounds)
+    p1, p99 = np.percentile(a, [1.0, 99.0], axis=0)
+    for i, col in enumerate(ANGLE_COLUMNS):
+        lo, hi = QMT_BOUNDS_DEG[col.rsplit("_", 1)[0]]
+        assert lo <= p1[i] and p99[i] <= hi, (col, p1[i], p99[i])
