@@ -402,8 +402,9 @@ KNEE_HINGE_MAX_RATIO = 0.4
 #: The shared hip flexion axis of the pelvis IMU (the principal direction of both hips' relative
 #: rates) defines the pelvis right axis of a self-calibration only if at least one hip's relative
 #: rate over the warm-up has a dominant axis: second/first singular value at most this. Simulated
-#: walking gives 0.33-0.40; in the qmt full-body warm-up (seated, legs swinging) the hips give
-#: 0.63-0.74 and that axis lies 74° from the hip-centre line, which is then used instead.
+#: treadmill walking (s01, s02) gives 0.31-0.40; in the qmt full-body warm-up (seated, legs
+#: swinging) the hips give 0.63-0.74 and that axis lies 74° from the hip-centre line, which is then
+#: used instead.
 HIP_AXIS_MAX_RATIO = 0.5
 
 

@@ -1,8 +1,10 @@
 """Importer for the qmt full-body example (``full_body_example_data.mat``): seven of its 16 IMUs.
 
 The file holds ``t`` (s) and, per body segment, a struct with ``acc`` (m/s², specific force),
-``gyr`` (rad/s) and ``quat`` (ignored: orientations are our fusion's job). All IMUs share one
-clock, so the output time base is ``t - t[0]``. Segment names map to ours as
+``gyr`` (rad/s) and ``quat``. The quat is another filter's *segment* orientation (z up): the sensor
+orientation times a constant sensor-to-segment rotation (89-161° per IMU on the example file), so
+it agrees with the gyro only after that rotation. It is ignored (orientations are our fusion's
+job). All IMUs share one clock, so the output time base is ``t - t[0]``. Segment names map to ours as
 ``hip`` → pelvis, ``upper_leg_right`` → thigh_r, ``lower_leg_right`` → shank_r, ``foot_right`` →
 foot_r (and left). :func:`open_qmt` gives a :class:`~kinestream.sources.Source`.
 """
