@@ -28,11 +28,20 @@ def _statics(line_deg: float, pelvis_right=None) -> Statics:
 def test_pelvis_right_rule(line_deg, flagged, expected):
     known = _statics(line_deg, HIP_AXIS if flagged else None)
     est = StreamingEstimator(statics=known)
-    assert est._pelvis_right_from_hip_axis(known) is expected
+    assert est._pelvis_right_from_hip_axis(known.vectors, known.axes) is expected
 
 
 def test_self_calibrated_uses_hip_axis():
-    assert StreamingEstimator()._pelvis_right_from_hip_axis(_statics(0.0)) is True
+    st = _statics(0.0)
+    assert StreamingEstimator()._pelvis_right_from_hip_axis(st.vectors, st.axes) is True
+
+
+def test_self_calibrated_without_a_dominant_hip_axis_uses_the_hip_centre_line():
+    """Neither hip's warm-up rate had a dominant axis (the warm-up's singular-value test)."""
+    st = _statics(60.0)
+    est = StreamingEstimator()
+    est._hip_axis_defined = False
+    assert est._pelvis_right_from_hip_axis(st.vectors, st.axes) is False
 
 
 def test_calibrated_run_gives_sane_hips(tmp_path):
