@@ -486,6 +486,7 @@ class StreamingEstimator:
         self._fused_cols = np.zeros(18, dtype=bool)
         self._D_fused = np.broadcast_to(np.eye(3), (_NSEG, 3, 3)).copy()
         self._M_fused: np.ndarray | None = None
+        self._unfit_segs: frozenset[str] = frozenset()  # their IMUs get no smoother variables
         #: warm-up data against the body model: knee hinge ratios and the knees that failed
         self.model_fit: dict = {"knee_hinge_ratio": {}, "unfit": []}
         self._last_present: frozenset[str] = frozenset(SEGMENTS)
@@ -734,10 +735,13 @@ class StreamingEstimator:
         the angles of the file's own segment orientations), while the fused orientations with the
         warm-up's heading corrections stay within 4-16°. So that leg's joints (hip, knee, ankle) are
         computed from the fused orientations of its IMUs and the pelvis IMU, carried by the warm-up
-        identification's heading corrections, with the identified anatomical frames.
+        identification's heading corrections, with the identified anatomical frames, and its three
+        IMUs get no smoother variables (as if absent), so they cannot drag the pelvis and the other
+        leg (simulated shank on a loose strap: left knee flexion relative RMSE 118° -> 6°).
         """
         self.model_fit = {"knee_hinge_ratio": {}, "unfit": []}
         self._fused_cols = np.zeros(18, dtype=bool)
+        self._unfit_segs = frozenset()
         for side in ("r", "l"):
             j = bi.joints.get(f"knee_{side}")
             if j is None or not math.isfinite(j.axis_ratio):
@@ -756,6 +760,7 @@ class StreamingEstimator:
                 if joint.side == side:
                     self._doubtful_cols[joint_slice(joint)] = True
                     self._fused_cols[joint_slice(joint)] = True
+            self._unfit_segs |= {f"thigh_{side}", f"shank_{side}", f"foot_{side}"}
 
     def _held_frames(self, bi: init.BodyInit, pelvis_up: np.ndarray) -> np.ndarray:
         """(7, 3, 3) anatomical frames for the joints of legs that fail the model fit.
@@ -1130,7 +1135,7 @@ class StreamingEstimator:
         D = self._warm_D.get(id(step)) if self._warm_D else None
         if D is None:
             D = self._kfs[-1].D if self._kfs else self._D_init
-        present = frozenset(seg for seg in SEGMENTS if seg not in step.missing)
+        present = frozenset(SEGMENTS) - frozenset(step.missing) - self._unfit_segs
         kf.present = present
         entering = present - self._last_present
         R0 = np.stack([_project_so3(D[i] @ step.R_fused[i]) for i in range(_NSEG)])
@@ -1158,6 +1163,8 @@ class StreamingEstimator:
         # a segment whose parent has no data floats (only its relative angles matter): weak priors on
         # its velocity, heading and position keep its gauge conditioned, as the pelvis' is
         floating = [seg for seg in present - {"pelvis"} if _PARENT[seg][0] not in present]
+        if "pelvis" in present and not {"thigh_r", "thigh_l"} & present:
+            floating.append("pelvis")  # no joint ties it to a child either (as in _entry_priors)
         for seg in floating:
             graph.add(gtsam.PriorFactorVector(K.vel(seg, k), np.zeros(3),
                                               iso(3, self.opts.velocity_gauge_sigma)))

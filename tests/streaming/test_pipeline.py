@@ -95,7 +95,8 @@ def test_a_knee_that_is_no_hinge_is_named_and_its_leg_flagged(sim_treadmill):
     """A right shank IMU flapping on a loose strap (its rate gets an independent 3-axis component,
     about 2 rad/s RMS, band-limited to ~3 Hz): that knee does not move like a hinge over the warm-up;
     the estimator names it and publishes the right leg's joints as not observable, the left leg's
-    knee as usual."""
+    knee as usual. The right leg's IMUs are kept out of the smoother, so the left leg and the right
+    hip keep their accuracy (with them in, the left knee flexion spanned ±177°)."""
     from kinestream.estimator.streaming import StreamingOptions
     from kinestream.sources import ArraySource, load_recording
 
@@ -114,6 +115,13 @@ def test_a_knee_that_is_no_hinge_is_named_and_its_leg_flagged(sim_treadmill):
     right = [i for i, c in enumerate(ANGLE_COLUMNS) if c.endswith("_r")]
     assert len(obs) > 100 and not obs[:, right].any()
     assert obs[-200:, ANGLE_COLUMNS.index("knee_flexion_l")].all()  # once its quality is computed
+    ref = [r for r in records if r.stage == "refined"]
+    tt, truth = read_angle_csv(sim_treadmill / "truth.csv")
+    errs = {e.column: e.rel_rmse for e in angle_errors(np.array([r.t_s for r in ref]),
+                                                         np.array([r.angles_deg for r in ref]), tt, truth)}
+    # measured: 0.6 (knee) and 1.6 (hip) deg without the flapping shank, 6.1 and 2.0 with it
+    assert errs["knee_flexion_l"] < 10.0 and errs["hip_flexion_l"] < 4.0
+    assert errs["hip_flexion_r"] < 4.0  # fused thigh and pelvis orientations (measured 2.8 deg)
 
 
 def test_refined_matches_live_closely_on_the_same_steps(replay_run):
