@@ -43,7 +43,8 @@ DEFAULT_REC = Path(__file__).resolve().parents[2].parent / "shared" / "recording
 
 
 class _Collect:
-    """Angles to CSV files (so the benchmark itself holds no growing arrays) and RSS samples."""
+    """Angles to CSV files (so the benchmark itself holds no growing arrays) and RSS samples:
+    (data time s, RSS MB, whether a mounting check had completed by then)."""
 
     def __init__(self, folder: Path, rss_every_s: float = 60.0) -> None:
         import psutil
@@ -51,7 +52,8 @@ class _Collect:
         from kinestream.listeners import CsvListener
 
         self.csv = {st: CsvListener(folder / f"{st}.csv", stage=st) for st in ("live", "refined")}
-        self.rss: list[tuple[float, float]] = []
+        self.rss: list[tuple[float, float, bool]] = []
+        self.checked = lambda: False  # set to the estimator's "a mounting check has completed"
         self._rss_every = rss_every_s
         self._next_rss = 0.0
         self._proc = psutil.Process()
@@ -62,7 +64,7 @@ class _Collect:
     def _on_angles(self, a) -> None:
         if a.stage == "refined" and a.t_s >= self._next_rss:
             self._next_rss = a.t_s + self._rss_every
-            self.rss.append((a.t_s, self._proc.memory_info().rss / 1e6))
+            self.rss.append((a.t_s, self._proc.memory_info().rss / 1e6, self.checked()))
 
     def arrays(self, stage: str) -> tuple[np.ndarray, np.ndarray]:
         return read_angle_csv(self.csv[stage].path)
@@ -80,6 +82,7 @@ def _run(source, calibration: Path | None, opts: StreamingOptions, rss_every_s: 
     col = _Collect(Path(tempfile.mkdtemp(prefix="ks_bench")), rss_every_s)
     statics = _statics(calibration)
     est = StreamingEstimator(opts, statics, CalibrationState.CALIBRATED)
+    col.checked = lambda: est.check_cpu_s > 0.0
     pipe = Pipeline(source, est, col.listeners(), health_every_s=5.0)
     st = pipe.run()
     return st, col, est
@@ -192,11 +195,15 @@ def main(argv: list[str]) -> int:
                   f"right {drift['r']:+.4f} deg/min, left {drift['l']:+.4f} deg/min   (goal |slope| <= 0.1)")
             rss = col.rss
             if rss:
-                warm = [r for r in rss if r[0] >= 120.0] or rss
+                # warm-up: the first 2 min and the first mounting check (its background
+                # identification allocates its working memory once)
+                warm = [r for r in rss if r[0] >= 120.0 and r[2]] or rss
                 print("\n== memory (RSS, MB, sampled every 60 s of data) ==")
                 print("t_min  " + " ".join(f"{r[0] / 60:6.1f}" for r in rss))
                 print("rss_mb " + " ".join(f"{r[1]:6.1f}" for r in rss))
-                print(f"after warm-up: start {warm[0][1]:.1f} MB at {warm[0][0] / 60:.1f} min, end "
+                print("checked" + " ".join(f"{'yes' if r[2] else 'no':>6s}" for r in rss))
+                print(f"after warm-up (2 min and the first mounting check): start {warm[0][1]:.1f} MB "
+                      f"at {warm[0][0] / 60:.1f} min, end "
                       f"{warm[-1][1]:.1f} MB at {warm[-1][0] / 60:.1f} min, growth "
                       f"{warm[-1][1] - warm[0][1]:+.1f} MB (goal < 5 MB)")
     return 0
