@@ -175,9 +175,9 @@ def test_full_queue_drops_and_counts_without_blocking(ptys):
 def test_exclusive_lock_keeps_a_second_reader_out(ptys):
     (p,) = ptys(1)
     first = PortReader(_specs([p])).start()
+    assert first.wait_connected(10.0)  # before the second starts: otherwise either may win the lock
     second = PortReader(_specs([p]), backoff_min_s=0.1, backoff_max_s=0.1).start()
     try:
-        assert first.wait_connected(3.0)
         time.sleep(0.3)
         st = second.status()[0]
         assert not st.connected and st.failed_opens >= 1
