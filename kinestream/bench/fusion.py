@@ -4,7 +4,10 @@
 
 Cases: simulator runs with truth (treadmill, home, calibration; several seeds; all seven IMUs of a
 run pooled) when :func:`kinestream.sim.simulate` is available, and the BROAD trials (one real IMU with
-optical truth, evaluated on the ``movement`` mask). Metrics per case and method:
+optical truth, evaluated on the ``movement`` mask). ``start`` cases are the treadmill runs cut to begin
+``START_LEAD_S`` before each IMU starts to move, scored over their first ``START_EVAL_S``: a subject who
+walks off right away, so the filter never sees rest and learns its bias in motion (the simulator's runs
+otherwise begin with a few seconds of standing). Metrics per case and method:
 
 * inclination RMSE, degrees: angle between the true and the estimated gravity direction in the sensor
   frame (heading-free);
@@ -34,6 +37,12 @@ log = logging.getLogger(__name__)
 
 DEFAULT_BROAD = Path(__file__).resolve().parents[2].parent / "shared" / "realdata" / "broad"
 SIM_KINDS = ("treadmill", "home", "calibration")
+#: in-motion start: lead before the motion onset, s, shorter than the rest detector's minimum
+#: (FusionParams.rest_min_s, 1 s) so no rest is detected; the onset is the first sample turning faster
+#: than START_ONSET_RAD_S; the start-up is scored over START_EVAL_S
+START_LEAD_S = 0.5
+START_ONSET_RAD_S = math.radians(10.0)
+START_EVAL_S = 10.0
 
 
 @dataclass
@@ -192,9 +201,27 @@ def sim_cases(seeds: list[int], duration_s: float) -> Iterator[Case]:
             for seg in SEGMENTS:
                 s = res.segments[seg]
                 flags = np.where(s.clip != 0, int(SampleFlag.SATURATED), 0)
-                yield Case(f"sim/{kind}", f"{kind}/s{seed}/{seg}", np.asarray(s.t_s), np.asarray(s.acc_m_s2),
-                           np.asarray(s.gyr_rad_s), np.asarray(res.truth.imu_q[seg]),
-                           np.ones(len(s.t_s), dtype=bool), flags)
+                c = Case(f"sim/{kind}", f"{kind}/s{seed}/{seg}", np.asarray(s.t_s), np.asarray(s.acc_m_s2),
+                         np.asarray(s.gyr_rad_s), np.asarray(res.truth.imu_q[seg]),
+                         np.ones(len(s.t_s), dtype=bool), flags)
+                yield c
+                if kind == "treadmill":
+                    start = in_motion_start(c)
+                    if start is not None:
+                        yield start
+
+
+def in_motion_start(c: Case) -> Case | None:
+    """The case cut to begin START_LEAD_S before its first sample turning faster than START_ONSET_RAD_S,
+    masked to its first START_EVAL_S (None if it never turns that fast or starts moving too early)."""
+    fast = np.flatnonzero(np.linalg.norm(c.gyr, axis=1) > START_ONSET_RAD_S)
+    if not len(fast) or c.t_s[fast[0]] - c.t_s[0] < START_LEAD_S:
+        return None
+    keep = c.t_s >= c.t_s[fast[0]] - START_LEAD_S
+    t = c.t_s[keep]
+    return Case(f"{c.group}-start", c.name.replace(c.group.split("/")[1], "start", 1), t, c.acc[keep],
+                c.gyr[keep], c.q_true[keep], t - t[0] < START_EVAL_S,
+                None if c.flags is None else c.flags[keep])
 
 
 # ---------------------------------------------------------------------------- main
