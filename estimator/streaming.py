@@ -99,7 +99,11 @@ class StreamingOptions:
 
     Attributes:
         keyframe_rate_hz: keyframes per second; the grid steps per keyframe are set from the
-            measured grid rate at the end of the warm-up (200 Hz: 20 steps, 100 Hz: 10).
+            measured grid rate at the end of the warm-up (200 Hz: 40 steps, 100 Hz: 20). With
+            ``lag_s`` 4 s at 5 keyframes/s the window holds as many keyframes as 2 s at 10/s (same
+            cost) but spans twice the time, and the pelvis-thigh relative heading is better
+            determined (calibrated s01-treadmill refined hip adduction 2.01 -> 1.83 deg, its
+            difference to the offline solve 1.71 -> 1.17 deg; the solve uses 5 keyframes/s too).
         live_rate_hz: live outputs per second (every n-th grid step, n from the grid rate).
         lag_s: fixed-lag window; refined angles leave it between ``lag_s`` and ``lag_s +
             marginalize_every_s`` after their time.
@@ -142,8 +146,8 @@ class StreamingOptions:
             (:class:`~kinestream.estimator.recalibration.RecalibrationOptions`).
     """
 
-    keyframe_rate_hz: float = 10.0
-    lag_s: float = 2.0
+    keyframe_rate_hz: float = 5.0
+    lag_s: float = 4.0
     marginalize_every_s: float = 2.0
     init_s: float = 5.0
     selfcal_s: float = 30.0

@@ -138,8 +138,8 @@ class EstimatorConfig:
         state_dir: folder for persisted estimator state (calibration updates, checkpoints).
     """
 
-    lag_s: float = 2.0
-    keyframe_rate_hz: float = 10.0
+    lag_s: float = 4.0
+    keyframe_rate_hz: float = 5.0
     calibration: Path | None = None
     state_dir: Path = Path("state")
 
@@ -327,8 +327,8 @@ def _parse_estimator(ctx: _Ctx, table: Any, base: Path) -> EstimatorConfig:
         raise ctx.error("estimator", "expected a table", "write it as an [estimator] table")
     ctx.check_keys(table, _ESTIMATOR_KEYS, "estimator")
     return EstimatorConfig(
-        lag_s=_positive(ctx, table, "lag_s", "estimator", 2.0, integer=False),
-        keyframe_rate_hz=_positive(ctx, table, "keyframe_rate_hz", "estimator", 10.0, integer=False),
+        lag_s=_positive(ctx, table, "lag_s", "estimator", 4.0, integer=False),
+        keyframe_rate_hz=_positive(ctx, table, "keyframe_rate_hz", "estimator", 5.0, integer=False),
         calibration=_path(ctx, table, "calibration", "estimator", base),
         state_dir=_path(ctx, table, "state_dir", "estimator", base) or base / "state",
     )

@@ -43,7 +43,7 @@ def test_example_config_loads_and_its_zenoh_table_is_valid():
     z = ZenohSettings.from_table(cfg.zenoh_table, cfg.box_id)
     assert (z.mode, z.listen, z.multicast_scouting, z.prefix) == (
         "router", ["tcp/127.0.0.1:7447"], False, "kinestream")
-    assert cfg.estimator.lag_s == 2.0 and cfg.estimator.keyframe_rate_hz == 10.0
+    assert cfg.estimator.lag_s == 4.0 and cfg.estimator.keyframe_rate_hz == 5.0
     assert cfg.output.csv == EXAMPLE.parent / "angles.csv"
     assert cfg.output.rate_hz == 100.0
     # zenoh_table is a copy: changing it does not change the configuration.

@@ -146,8 +146,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--latency-s", type=float, default=30.0, help="data seconds replayed at speed 1.0")
     ap.add_argument("--home-min", type=float, default=30.0, help="simulated home recording length, min")
     ap.add_argument("--selfcal-s", type=float, default=30.0)
-    ap.add_argument("--lag-s", type=float, default=2.0)
-    ap.add_argument("--keyframe-hz", type=float, default=10.0)
+    ap.add_argument("--lag-s", type=float, default=4.0)
+    ap.add_argument("--keyframe-hz", type=float, default=5.0)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     rec = args.recording

@@ -107,7 +107,7 @@ def run_command(
     init_s: float = typer.Option(5.0, "--init-s",
                                  help="Warm-up with a calibration or saved state (heading alignment), s."),
     lag_s: float | None = typer.Option(None, "--lag-s",
-                                       help="Fixed-lag window, s (default: the configuration's, else 2)."),
+                                       help="Fixed-lag window, s (default: the configuration's, else 4)."),
     hip_drift: bool = typer.Option(True, "--hip-drift/--no-hip-drift",
                                    help="Streaming hip I/E drift detector + soft factor."),
 ) -> None:

@@ -176,11 +176,11 @@ def test_the_box_configuration_sets_the_smoother_lag_and_keyframe_rate(tmp_path)
     from kinestream.config import load_config
 
     example = Path(__file__).resolve().parents[2] / "deploy" / "example.toml"
-    text = example.read_text().replace("lag_s = 2.0", "lag_s = 4.0").replace(
-        "keyframe_rate_hz = 10.0", "keyframe_rate_hz = 5.0")
+    text = example.read_text().replace("lag_s = 4.0", "lag_s = 6.0").replace(
+        "keyframe_rate_hz = 5.0", "keyframe_rate_hz = 2.5")
     (tmp_path / "box.toml").write_text(text)
     cfg = load_config(tmp_path / "box.toml")
     opts = streaming_options(cfg, None, selfcal_s=20.0)
-    assert (opts.lag_s, opts.keyframe_rate_hz, opts.selfcal_s) == (4.0, 5.0, 20.0)
+    assert (opts.lag_s, opts.keyframe_rate_hz, opts.selfcal_s) == (6.0, 2.5, 20.0)
     assert streaming_options(cfg, 3.0).lag_s == 3.0
-    assert streaming_options(None, None).lag_s == 2.0
+    assert streaming_options(None, None).lag_s == 4.0

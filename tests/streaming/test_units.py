@@ -169,7 +169,8 @@ def test_the_window_stays_conditioned_without_periodic_restarts(tmp_path):
     from kinestream.sources import open_recording
 
     write_recording(simulate("treadmill", 24.0, seed=4), tmp_path)
-    est = StreamingEstimator(StreamingOptions(selfcal_s=5.0, lag_s=3.0, quality_every_s=3.0))
+    est = StreamingEstimator(StreamingOptions(selfcal_s=5.0, lag_s=3.0, keyframe_rate_hz=10.0,
+                                              quality_every_s=3.0))
     Pipeline(open_recording(tmp_path / "recording.kcap"), est, []).run()
     assert est.updates > 150
     assert est.failures == 0 and est.restarts == 0
