@@ -61,12 +61,17 @@ class ModelOptions:
 
 @dataclass
 class StaticPriors:
-    """Prior means and sigmas of the static variables (IMU frames; m, unit vectors)."""
+    """Prior means and sigmas of the static variables (IMU frames; m, unit vectors).
+
+    ``acc_bias_sigma``: one-sigma of the accelerometer bias priors, m/s² (None: the noise model's
+    ``bias_acc_sigma``).
+    """
 
     vectors: dict[str, np.ndarray]
     axes: dict[str, np.ndarray]
     vector_sigma: dict[str, float]
     axis_sigma: dict[str, float]
+    acc_bias_sigma: float | None = None
 
 
 @dataclass
@@ -173,7 +178,8 @@ def add_static_factors(graph: gtsam.NonlinearFactorGraph, priors: StaticPriors, 
     for name in used_axes(opts):
         graph.add(gtsam.PriorFactorUnit3(K.axis(name), gtsam.Unit3(np.asarray(priors.axes[name], float)),
                                          iso(2, priors.axis_sigma[name])))
-    n_bias = diag([nz.bias_acc_sigma] * 3 + [nz.bias_gyr_sigma] * 3)
+    acc_sigma = nz.bias_acc_sigma if priors.acc_bias_sigma is None else priors.acc_bias_sigma
+    n_bias = diag([acc_sigma] * 3 + [nz.bias_gyr_sigma] * 3)
     for seg in SEGMENTS:
         graph.add(gtsam.PriorFactorConstantBias(K.bias(seg), data.bias(seg), n_bias))
     if not opts.segment_factors:

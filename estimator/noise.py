@@ -42,6 +42,14 @@ class NoiseParams:
         equality_sigma: left/right segment length equality, m.
         axis_angle_sigma: knee axis to femur/tibia angle, rad (around 90°, anatomical spread).
         bias_acc_sigma / bias_gyr_sigma: prior on the static per-window IMU bias, m/s² and rad/s.
+        bias_acc_sigma_calibrated: accelerometer bias prior of a solve that starts from a calibration
+            file, m/s²: a few mg, the residual bias of a factory-calibrated MEMS accelerometer. With
+            ``bias_acc_sigma`` instead, the static bias absorbs a constant tilt of the IMU (1° of tilt
+            is 0.17 m/s² of gravity) and the joint constraints pull the thigh and shank IMUs 4–8° out
+            of their gravity-consistent tilt in the sagittal plane (measured against the simulator's
+            true IMU orientations; the fused orientations are within 0.1° in the mean): the knee
+            flexion offset then sits in the orientations, and only vectors free to move far from the
+            calibrated ones (several cm) hide it.
         gauge_position_sigma: pelvis IMU position at the first keyframe, m (gauge).
         gauge_yaw_sigma: pelvis IMU heading at the first keyframe, rad (gauge).
         gauge_tilt_sigma: pelvis IMU roll/pitch prior at the first keyframe, rad (weak; gravity in the
@@ -78,6 +86,7 @@ class NoiseParams:
     equality_sigma: float = 0.005
     axis_angle_sigma: float = np.radians(8.0)
     bias_acc_sigma: float = 0.3
+    bias_acc_sigma_calibrated: float = 0.05
     bias_gyr_sigma: float = 0.05
     gauge_position_sigma: float = 1e-3
     gauge_yaw_sigma: float = 1e-3

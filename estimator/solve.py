@@ -308,7 +308,7 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
                               {n: nz.axis_prior_sigma for n in bi.axes})
     else:
         priors = StaticPriors(dict(priors.vectors), dict(priors.axes), dict(priors.vector_sigma),
-                              dict(priors.axis_sigma))
+                              dict(priors.axis_sigma), priors.acc_bias_sigma)
         for n in bi.axes:
             if n.startswith("hip"):
                 priors.axes[n] = bi.axes[n]
@@ -406,8 +406,12 @@ def solve_arrays(t, acc, gyr, priors: StaticPriors | None, known: Statics | None
 
 
 def priors_from_statics(st: Statics, opts: ModelOptions, hip_sigma: float | None = None,
-                        other_sigma: float | None = None, axis_sigma: float | None = None) -> StaticPriors:
+                        other_sigma: float | None = None, axis_sigma: float | None = None,
+                        acc_bias_sigma: float | None = None) -> StaticPriors:
     """Priors centred on known statics: the four hip-connected vectors get ``hip_sigma``.
+
+    The accelerometer biases get ``acc_bias_sigma`` (default: the noise model's
+    ``bias_acc_sigma_calibrated``; see there why a loose one costs the knee flexion offset).
 
     When the statics say the hip centres were not located in the pelvis IMU frame (``pelvis_right``
     set: the pelvis IMU barely rotated, as in a calibration task done standing), the two pelvis→hip
@@ -422,7 +426,8 @@ def priors_from_statics(st: Statics, opts: ModelOptions, hip_sigma: float | None
     tight = set(HIP_VECTORS) if st.pelvis_right is None else set(HIP_VECTORS) - set(PELVIS_HIP_VECTORS)
     return StaticPriors(dict(st.vectors), dict(st.axes),
                         {n: (hs if n in tight else os_) for n in st.vectors},
-                        {n: ax for n in st.axes})
+                        {n: ax for n in st.axes},
+                        nz.bias_acc_sigma_calibrated if acc_bias_sigma is None else acc_bias_sigma)
 
 
 __all__ = ["SolveOptions", "Statics", "WindowResult", "SolveResult", "common_grid", "fuse", "solve_window",
@@ -445,7 +450,8 @@ def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | N
         R_f, bg = fuse(t[first], {s: acc[s][first] for s in SEGMENTS}, {s: gyr[s][first] for s in SEGMENTS})
         res0 = solve_window(window_data(t, acc, gyr, bg, first), R_f, None, opts)
         known = res0.statics
-        priors = priors_from_statics(known, opts.model, hip_sigma=opts.model.noise.vector_prior_sigma)
+        priors = priors_from_statics(known, opts.model, hip_sigma=opts.model.noise.vector_prior_sigma,
+                                     acc_bias_sigma=opts.model.noise.bias_acc_sigma)
         log.warning("no calibration: self-calibrated from the first %.0f s", t[first][-1] - t[first][0])
     else:
         known = calibration.statics

@@ -27,3 +27,28 @@ def test_hip_vector_sigmas(pelvis_right):
         # hip centres not located in the pelvis frame: the pelvis→hip vectors are only a start
         tight = n in HIP_VECTORS and (located or n not in PELVIS_HIP_VECTORS)
         assert pr.vector_sigma[n] == (nz.vector_prior_sigma_calibrated if tight else nz.vector_prior_sigma), n
+
+
+@pytest.mark.parametrize("acc_bias_sigma", [None, 0.2])
+def test_accelerometer_bias_prior_sigma(acc_bias_sigma):
+    """A calibrated solve holds the accelerometer biases at bias_acc_sigma_calibrated (a few mg), so
+    the bias cannot absorb a tilt of the IMU; the graph's bias priors carry exactly that sigma."""
+    import gtsam
+
+    from kinestream.conventions import SEGMENTS
+    from kinestream.estimator.bodymodel import WindowData, add_static_factors
+
+    opts = ModelOptions()
+    nz = opts.noise
+    pr = priors_from_statics(_statics(None), opts, acc_bias_sigma=acc_bias_sigma)
+    want = nz.bias_acc_sigma_calibrated if acc_bias_sigma is None else acc_bias_sigma
+    assert pr.acc_bias_sigma == want
+    assert nz.bias_acc_sigma_calibrated < nz.bias_acc_sigma
+    data = WindowData(np.zeros(2), {}, {}, {s: np.zeros(3) for s in SEGMENTS})
+    graph = gtsam.NonlinearFactorGraph()
+    add_static_factors(graph, pr, data, opts)
+    factors = [graph.at(i) for i in range(graph.size())]
+    bias = [f for f in factors if isinstance(f, gtsam.PriorFactorConstantBias)]
+    assert len(bias) == len(SEGMENTS)
+    for f in bias:
+        np.testing.assert_allclose(f.noiseModel().sigmas(), [want] * 3 + [nz.bias_gyr_sigma] * 3)
