@@ -33,7 +33,8 @@ class NoiseParams:
         axis_prior_sigma_calibrated: prior on axes taken from a calibration file, rad.
         vector_prior_sigma: prior on IMU→joint vectors from the data-driven initialisation, m.
         vector_prior_sigma_calibrated: prior on vectors from a calibration file, m (the paper's
-            augmentation 1 for the four hip-connected vectors).
+            augmentation 1, there for the four hip-connected vectors; here for every vector the
+            calibration located).
         femur_length / femur_length_sigma / femur_min / femur_max: femur segment, m (ANSUR II pooled,
             sigma widened to cover tall and short subjects).
         tibia_length / tibia_length_sigma / tibia_min / tibia_max: tibia, m.

@@ -40,9 +40,8 @@ from kinestream.estimator.bodymodel import (
 
 log = logging.getLogger(__name__)
 
-HIP_VECTORS = ("pelvis>hip_r", "pelvis>hip_l", "thigh_r>hip_r", "thigh_l>hip_l")
 #: The two hip-connected vectors in the pelvis IMU frame (observable only when the pelvis IMU rotates).
-PELVIS_HIP_VECTORS = HIP_VECTORS[:2]
+PELVIS_HIP_VECTORS = ("pelvis>hip_r", "pelvis>hip_l")
 #: The pelvis right direction is the hip-centre line (paper Eq. 2) unless that line is further than
 #: this from the pelvis hip-flexion axis, deg (then the hip centres were not observable).
 PELVIS_LINE_TOL_DEG = 20.0
@@ -405,27 +404,31 @@ def solve_arrays(t, acc, gyr, priors: StaticPriors | None, known: Statics | None
     return SolveResult(t, out, results)
 
 
-def priors_from_statics(st: Statics, opts: ModelOptions, hip_sigma: float | None = None,
-                        other_sigma: float | None = None, axis_sigma: float | None = None,
+def priors_from_statics(st: Statics, opts: ModelOptions, vector_sigma: float | None = None,
+                        unlocated_sigma: float | None = None, axis_sigma: float | None = None,
                         acc_bias_sigma: float | None = None) -> StaticPriors:
-    """Priors centred on known statics: the four hip-connected vectors get ``hip_sigma``.
+    """Priors centred on known statics: every IMU→joint vector gets ``vector_sigma``.
 
-    The accelerometer biases get ``acc_bias_sigma`` (default: the noise model's
-    ``bias_acc_sigma_calibrated``; see there why a loose one costs the knee flexion offset).
+    The paper's augmentation 1 holds only the four hip-connected vectors; holding the knee and
+    ankle vectors too keeps the femur and tibia frames (their long axes come from these vectors)
+    on the calibrated ones, which the gait windows otherwise move 2–6 cm toward a functional fit.
 
     When the statics say the hip centres were not located in the pelvis IMU frame (``pelvis_right``
     set: the pelvis IMU barely rotated, as in a calibration task done standing), the two pelvis→hip
-    vectors are only a starting point and get ``other_sigma`` instead: held tight, a wrong hip centre
-    makes the pelvis rotation accelerate it wrongly in every stride, and the legs' orientations absorb
-    that as a within-stride tilt error.
+    vectors are only a starting point and get ``unlocated_sigma`` instead: held tight, a wrong hip
+    centre makes the pelvis rotation accelerate it wrongly in every stride, and the legs'
+    orientations absorb that as a within-stride tilt error.
+
+    The accelerometer biases get ``acc_bias_sigma`` (default: the noise model's
+    ``bias_acc_sigma_calibrated``; see there why a loose one costs the knee flexion offset).
     """
     nz = opts.noise
-    hs = nz.vector_prior_sigma_calibrated if hip_sigma is None else hip_sigma
-    os_ = nz.vector_prior_sigma if other_sigma is None else other_sigma
+    vs = nz.vector_prior_sigma_calibrated if vector_sigma is None else vector_sigma
+    us = nz.vector_prior_sigma if unlocated_sigma is None else unlocated_sigma
     ax = nz.axis_prior_sigma_calibrated if axis_sigma is None else axis_sigma
-    tight = set(HIP_VECTORS) if st.pelvis_right is None else set(HIP_VECTORS) - set(PELVIS_HIP_VECTORS)
+    loose = set() if st.pelvis_right is None else set(PELVIS_HIP_VECTORS)
     return StaticPriors(dict(st.vectors), dict(st.axes),
-                        {n: (hs if n in tight else os_) for n in st.vectors},
+                        {n: (us if n in loose else vs) for n in st.vectors},
                         {n: ax for n in st.axes},
                         nz.bias_acc_sigma_calibrated if acc_bias_sigma is None else acc_bias_sigma)
 
@@ -439,7 +442,8 @@ def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | N
     """The offline method on a recording on the common grid.
 
     With a :class:`~kinestream.estimator.calibration.Calibration`, every window starts from its
-    statics and gets priors on them (tight on the four hip-connected vectors: paper augmentation 1).
+    statics and gets priors on them (tight on every located vector: paper augmentation 1 extended to
+    the knee and ankle vectors, see :func:`priors_from_statics`).
     Without one, the first window is solved with data-driven priors and its statics then play the
     calibration's role for all windows (self-calibration).
     """
@@ -450,7 +454,7 @@ def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | N
         R_f, bg = fuse(t[first], {s: acc[s][first] for s in SEGMENTS}, {s: gyr[s][first] for s in SEGMENTS})
         res0 = solve_window(window_data(t, acc, gyr, bg, first), R_f, None, opts)
         known = res0.statics
-        priors = priors_from_statics(known, opts.model, hip_sigma=opts.model.noise.vector_prior_sigma,
+        priors = priors_from_statics(known, opts.model, vector_sigma=opts.model.noise.vector_prior_sigma,
                                      acc_bias_sigma=opts.model.noise.bias_acc_sigma)
         log.warning("no calibration: self-calibrated from the first %.0f s", t[first][-1] - t[first][0])
     else:

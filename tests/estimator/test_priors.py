@@ -1,11 +1,11 @@
-"""Priors of a solve from known statics (calibration): which vectors are held tight."""
+"""Priors of a solve from known statics (calibration): which vectors are held tight, bias priors."""
 
 import numpy as np
 import pytest
 
 from kinestream.estimator import keys as K
 from kinestream.estimator.bodymodel import ModelOptions
-from kinestream.estimator.solve import HIP_VECTORS, PELVIS_HIP_VECTORS, Statics, priors_from_statics
+from kinestream.estimator.solve import PELVIS_HIP_VECTORS, Statics, priors_from_statics
 
 
 def _statics(pelvis_right) -> Statics:
@@ -24,8 +24,9 @@ def test_hip_vector_sigmas(pelvis_right):
     located = pelvis_right is None
     for n in K.VECTORS:
         np.testing.assert_array_equal(pr.vectors[n], st.vectors[n])
-        # hip centres not located in the pelvis frame: the pelvis→hip vectors are only a start
-        tight = n in HIP_VECTORS and (located or n not in PELVIS_HIP_VECTORS)
+        # every calibrated vector is held, except the pelvis→hip ones when the hip centres were not
+        # located in the pelvis frame (then only a start)
+        tight = located or n not in PELVIS_HIP_VECTORS
         assert pr.vector_sigma[n] == (nz.vector_prior_sigma_calibrated if tight else nz.vector_prior_sigma), n
 
 
