@@ -419,13 +419,14 @@ def priors_from_statics(st: Statics, opts: ModelOptions, vector_sigma: float | N
     centre makes the pelvis rotation accelerate it wrongly in every stride, and the legs'
     orientations absorb that as a within-stride tilt error.
 
-    The accelerometer biases get ``acc_bias_sigma`` (default: the noise model's
-    ``bias_acc_sigma_calibrated``; see there why a loose one costs the knee flexion offset).
+    The axes get ``axis_sigma`` (default: ``axis_prior_sigma_hinge_calibrated``; :func:`solve_window`
+    replaces the hip axes by the window's own). The accelerometer biases get ``acc_bias_sigma``
+    (default: ``bias_acc_sigma_calibrated``; see there why a loose one costs the knee flexion offset).
     """
     nz = opts.noise
     vs = nz.vector_prior_sigma_calibrated if vector_sigma is None else vector_sigma
     us = nz.vector_prior_sigma if unlocated_sigma is None else unlocated_sigma
-    ax = nz.axis_prior_sigma_calibrated if axis_sigma is None else axis_sigma
+    ax = nz.axis_prior_sigma_hinge_calibrated if axis_sigma is None else axis_sigma
     loose = set() if st.pelvis_right is None else set(PELVIS_HIP_VECTORS)
     return StaticPriors(dict(st.vectors), dict(st.axes),
                         {n: (us if n in loose else vs) for n in st.vectors},
@@ -454,8 +455,10 @@ def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | N
         R_f, bg = fuse(t[first], {s: acc[s][first] for s in SEGMENTS}, {s: gyr[s][first] for s in SEGMENTS})
         res0 = solve_window(window_data(t, acc, gyr, bg, first), R_f, None, opts)
         known = res0.statics
-        priors = priors_from_statics(known, opts.model, vector_sigma=opts.model.noise.vector_prior_sigma,
-                                     acc_bias_sigma=opts.model.noise.bias_acc_sigma)
+        nz = opts.model.noise
+        priors = priors_from_statics(known, opts.model, vector_sigma=nz.vector_prior_sigma,
+                                     axis_sigma=nz.axis_prior_sigma_calibrated,
+                                     acc_bias_sigma=nz.bias_acc_sigma)
         log.warning("no calibration: self-calibrated from the first %.0f s", t[first][-1] - t[first][0])
     else:
         known = calibration.statics

@@ -53,3 +53,17 @@ def test_accelerometer_bias_prior_sigma(acc_bias_sigma):
     assert len(bias) == len(SEGMENTS)
     for f in bias:
         np.testing.assert_allclose(f.noiseModel().sigmas(), [want] * 3 + [nz.bias_gyr_sigma] * 3)
+
+
+def test_calibrated_axis_sigmas():
+    """The calibration's knee and ankle axes are held at axis_prior_sigma_hinge_calibrated (~1°),
+    tighter than the sigma of axes a window carries over; an explicit sigma overrides it."""
+    opts = ModelOptions()
+    nz = opts.noise
+    st = _statics(None)
+    pr = priors_from_statics(st, opts)
+    assert set(pr.axis_sigma) == set(st.axes)
+    assert all(s == nz.axis_prior_sigma_hinge_calibrated for s in pr.axis_sigma.values())
+    assert nz.axis_prior_sigma_hinge_calibrated < nz.axis_prior_sigma_calibrated
+    pr = priors_from_statics(st, opts, axis_sigma=nz.axis_prior_sigma_calibrated)
+    assert all(s == nz.axis_prior_sigma_calibrated for s in pr.axis_sigma.values())
