@@ -270,6 +270,17 @@ def _rel_correction(D_a: np.ndarray, D_b: np.ndarray, t_a: float, t_b: float, t:
     return so3.slerp(D_a, D_b, (np.clip(t, t_a, t_b) - t_a) / (t_b - t_a))
 
 
+def _realigned(D: np.ndarray, idf: recal.Identified, changed: frozenset[str]) -> np.ndarray:
+    """Heading corrections D (7, 3, 3) with those of the re-identified IMUs in ``changed`` (but the
+    pelvis) replaced: the re-identification aligned them to the pelvis' fused frame, and the pelvis
+    keeps its own correction D[0]."""
+    out = D.copy()
+    for seg in changed - {"pelvis"}:
+        i = _SEG_INDEX[seg]
+        out[i] = _project_so3(D[0] @ idf.R_end[i] @ idf.R_fused_end[i].T)
+    return out
+
+
 def _project_so3(R: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(R)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
@@ -971,15 +982,10 @@ class StreamingEstimator:
             st.acc_bias[seg] = self._acc_bias[i].copy()
         # new heading corrections of the moved IMUs: the re-identification aligned them to the pelvis'
         # fused frame; the smoother's pelvis is D_pelvis times that
-        D = self._D_init.copy()
-        for seg in changed - {"pelvis"}:
-            i = _SEG_INDEX[seg]
-            D[i] = _project_so3(D[0] @ idf.R_end[i] @ idf.R_fused_end[i].T)
+        D = _realigned(self._D_init, idf, changed)
         self._D_init = D
         self._D_live = D.copy()
-        for seg in changed - {"pelvis"}:
-            i = _SEG_INDEX[seg]
-            self._D_fused[i] = _project_so3(self._D_fused[0] @ idf.R_end[i] @ idf.R_fused_end[i].T)
+        self._D_fused = _realigned(self._D_fused, idf, changed)
         self._R_last = D @ idf.R_fused_end  # (the pelvis axis sign cue of _update_M reads it)
         p = self._priors
         vs = dict(p.vector_sigma)
@@ -1172,7 +1178,8 @@ class StreamingEstimator:
         for seg in floating:
             graph.add(gtsam.PriorFactorVector(K.vel(seg, k), np.zeros(3),
                                               iso(3, self.opts.velocity_gauge_sigma)))
-        self._pose_priors(graph, values, k, floating, tilt=1.0, heading=0.5, position=1.0)
+        self._pose_priors(graph, values, k, floating, tilt=1.0, heading=0.5,
+                          position=self.opts.position_gauge_sigma)
         if self.opts.hip_drift:
             for side, sign in _HIP_SIGN.items():
                 if self.drift.active(side) and {"pelvis", f"thigh_{side}"} <= present:
@@ -1184,8 +1191,9 @@ class StreamingEstimator:
                     self.drift_factors += 1
         # weak priors on the pelvis velocity and position: the common velocity and position of all
         # IMUs are gauges that only the anchor keyframe's priors fix; without them the window
-        # becomes ill-conditioned after a while (see ``position_gauge_sigma``)
-        if "pelvis" in present:
+        # becomes ill-conditioned after a while (see ``position_gauge_sigma``); a floating pelvis
+        # has them already
+        if "pelvis" in present and "pelvis" not in floating:
             graph.add(gtsam.PriorFactorVector(K.vel("pelvis", k), np.zeros(3),
                                               iso(3, self.opts.velocity_gauge_sigma)))
             graph.add(gtsam.PoseTranslationPrior3D(K.pose("pelvis", k), pos["pelvis"][0] + shift,
