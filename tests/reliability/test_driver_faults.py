@@ -143,7 +143,9 @@ def test_device_reboot_in_the_stream_is_configured_again(rig):
     assert st["clock_jumps"] == 1 and st["wakeups"] == 1
     seq = [s.seq for s in samples]
     assert seq == sorted(seq) and len(set(seq)) == len(seq)  # unwrapped counter stays monotonic
-    assert _host_time_offset(rig, "foot_l", lost[-1]) < 0.02
+    # Same bound as the clock-leap test above: host-arrival jitter on a loaded machine, not a lost
+    # mapping (the device clock restarted from zero, so a lost one is seconds off).
+    assert _host_time_offset(rig, "foot_l", lost[-1]) < 0.04
 
 
 def test_imu_missing_from_the_start(tmp_path):
