@@ -267,7 +267,7 @@ def _drift_correct(values: gtsam.Values, t_kf: np.ndarray, kf_count: int, static
 
 def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: StaticPriors | None,
                  opts: SolveOptions, known: Statics | None = None,
-                 carry: Statics | None = None) -> WindowResult:
+                 carry: Statics | None = None, initial: init.BodyInit | None = None) -> WindowResult:
     """Initialise, build and solve one window; returns full-rate orientations and statics.
 
     Args:
@@ -277,6 +277,8 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
         known: statics to initialise from (e.g. a calibration or the previous window).
         carry: the previous window's statics: its gait hip axes start this window and hold it with
             the calibrated axis sigma, so consecutive windows share one pelvis frame.
+        initial: the window's :func:`init.initialise` result if the caller has it already (same
+            arguments: ``known`` vectors and non-hip axes); computed here otherwise.
     """
     t0, c0 = time.perf_counter(), time.process_time()
     rate = 1.0 / float(np.median(np.diff(data.t_s)))
@@ -287,8 +289,8 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
     if carry is not None:
         axes_known = dict(axes_known or {})
         axes_known.update({n: a for n, a in carry.axes.items() if n.startswith("hip")})
-    bi = init.initialise(data.t_s, data.acc, gyr_c, R_fused, rate,
-                         None if known is None else known.vectors, axes_known)
+    bi = initial if initial is not None else init.initialise(
+        data.t_s, data.acc, gyr_c, R_fused, rate, None if known is None else known.vectors, axes_known)
     pelvis_up = frames.mean_up(data.acc["pelvis"]) if known is None else known.pelvis_up
     # pelvis right direction: hip-centre line unless the hips are not observable (see Statics)
     pelvis_right = None if known is None else (True if known.pelvis_right is not None else None)

@@ -62,7 +62,7 @@ import copy
 import logging
 import math
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -84,7 +84,13 @@ from kinestream.estimator.bodymodel import (
     used_axes,
 )
 from kinestream.estimator.noise import diag, iso, preintegration_params
-from kinestream.estimator.solve import PELVIS_LINE_TOL_DEG, Statics
+from kinestream.estimator.solve import (
+    PELVIS_LINE_TOL_DEG,
+    SolveOptions,
+    Statics,
+    priors_from_statics,
+    solve_window,
+)
 from kinestream.records import CalibrationState, JointAngles
 
 log = logging.getLogger(__name__)
@@ -116,6 +122,24 @@ class StreamingOptions:
             ``motion_rate_rad_s``): headings and joint vectors are not observable while standing.
         motion_rate_rad_s: rate threshold of "movement", rad/s.
         max_warmup_s: the warm-up buffer slides beyond this length while the subject keeps still.
+        warmup_refine: refine the warm-up's identification by the offline solve's batch LM over the
+            warm-up buffer (:func:`~kinestream.estimator.solve.solve_window`: the same factors, all
+            keyframes at once) before streaming from it. The algebraic identification alone left
+            relative headings 10-15 deg off on s02 and self-calibrated vectors the fixed-lag window
+            corrects only slowly (measured, relative RMSE hip flexion / adduction / rotation, before
+            -> after: calibrated s02-treadmill 2.02/4.59/3.50 -> 1.21/2.28/1.53, self-calibrated
+            s01-treadmill 3.22/5.15/5.10 -> 1.54/2.08/1.23). Skipped when an IMU is absent or a knee
+            fails the model fit (the solve needs all seven, on a model they fit).
+        warmup_refine_wait: the refinement runs on a background thread; streaming starts this many
+            warm-up lengths of data after the buffer ended, waiting for the thread only if it is not
+            done by then (a replay at full speed always waits there, so results do not depend on the
+            machine's speed; live, the thread has that long: 5 s buffer 1.4-6.6 s of CPU, 30 s buffer
+            37-48 s on a 2-core machine shared with two other heavy jobs, less on a quiet one). The
+            steps that arrived meanwhile are caught up.
+        catchup_steps: after the warm-up, grid steps processed per incoming step until the buffered
+            ones are caught up, when they arrived in real time (bounded work per step: a watchdog or
+            the serial queues never see one long stall); a replay faster than real time catches up
+            at once.
         hip_drift: run the streaming hip I/E drift mechanism (:class:`HipRotationAnchor` + soft factor).
         hip_drift_window_s / hip_drift_threshold_deg_s: window (s) and slope threshold (deg/s, the
             offline solve's value) of the residual-drift monitor reported in health.
@@ -154,6 +178,9 @@ class StreamingOptions:
     min_motion_s: float = 3.0
     motion_rate_rad_s: float = 1.0
     max_warmup_s: float = 120.0
+    warmup_refine: bool = True
+    warmup_refine_wait: float = 1.0
+    catchup_steps: int = 4
     converge_s: float = 120.0
     hip_drift: bool = True
     hip_drift_window_s: float = 30.0
@@ -460,6 +487,9 @@ class StreamingEstimator:
         self._known_state = statics_state
         self._foot_M = foot_M
         self._warm: list[GridStep] = []
+        self._warmup_job: _WarmupJob | None = None
+        self._backlog: collections.deque[GridStep] = collections.deque()  # steps not yet streamed
+        self._warm_left = 0  # warm-up steps among them (they carry the warm-up's heading offsets)
         self._warm_moving: collections.deque[bool] = collections.deque()
         self._R_last: np.ndarray | None = None
         self.drift = HipRotationAnchor(self.opts.hip_drift_window_s, self.opts.hip_drift_threshold_deg_s)
@@ -545,12 +575,18 @@ class StreamingEstimator:
 
     @property
     def buffered_steps(self) -> int:
-        """Grid steps held (warm-up buffer plus steps waiting to be refined)."""
-        return len(self._warm) + len(self._steps)
+        """Grid steps held (warm-up buffer, steps not yet caught up, steps waiting to be refined)."""
+        job = self._warmup_job
+        return len(self._warm) + len(self._backlog) + len(self._steps) + (len(job.warm) if job else 0)
 
     def push(self, step: GridStep) -> list[JointAngles]:
         """Consume one grid step; returns the live and refined angles that became ready."""
         if self._smoother is None:
+            if self._warmup_job is not None:
+                self._backlog.append(step)
+                if step.t_s < self._warmup_job.start_t_s:
+                    return []
+                return self._start_from_job()
             self._warm.append(step)
             rates = [float(np.linalg.norm(step.gyr[i] - step.gyr_bias[i])) for i in range(1, _NSEG)
                      if SEGMENTS[i] not in step.missing]
@@ -566,17 +602,23 @@ class StreamingEstimator:
             moving_s = self._moving_n * span / max(1, len(self._warm) - 1)
             if span < need or moving_s < min(o.min_motion_s, need):
                 return []
-            return self._start()
+            return self._warm_up()
+        if self._backlog:
+            self._backlog.append(step)
+            return self._catch_up(self.opts.catchup_steps)
         return self._stream(step)
 
     def finish(self) -> list[JointAngles]:
         """End of data: the remaining window is emitted as refined angles."""
         out: list[JointAngles] = []
-        if self._smoother is None:
+        if self._smoother is None and self._warmup_job is None:
             if len(self._warm) < 40:
                 log.warning("stream ended during the warm-up (%d steps): no angles", len(self._warm))
                 return out
-            out += self._start()
+            out += self._warm_up()
+        if self._warmup_job is not None:
+            out += self._start_from_job()
+        out += self._catch_up(len(self._backlog))
         while self._kfs:
             kf = self._kfs[0]
             self._read_estimate(kf)
@@ -607,30 +649,94 @@ class StreamingEstimator:
         }
 
     # ----------------------------------------------------------------------------- warm-up
-    def _start(self) -> list[JointAngles]:
-        import time
-
-        t0 = time.perf_counter()
+    def _warm_up(self) -> list[JointAngles]:
+        """The warm-up buffer is complete: identify (and refine on a background thread), then start."""
         warm = self._warm
         self._warm = []
-        t = np.array([s.t_s for s in warm])
-        have = {seg: np.array([seg not in s.missing for s in warm]) for seg in SEGMENTS}
-        absent = frozenset(seg for seg in SEGMENTS if have[seg].mean() < 1.0 - _WARMUP_MISSING_MAX)
-        self._absent_at_start = absent
-        if absent:
+        data = _warmup_data(warm)
+        if data.absent:
             log.warning("no data from %s during the warm-up: the joints they belong to are NaN%s",
-                        ", ".join(sorted(absent)), "" if self.known is not None else
+                        ", ".join(sorted(data.absent)), "" if self.known is not None else
                         " and stay so in this run (not calibrated: restart once the IMUs are worn)")
-        acc = {seg: _bridge(t, np.stack([s.acc[i] for s in warm]), have[seg])
-               for i, seg in enumerate(SEGMENTS)}
-        gyr = {seg: _bridge(t, np.stack([s.gyr[i] for s in warm]), have[seg])
-               for i, seg in enumerate(SEGMENTS)}
-        Rf = {seg: np.stack([s.R_fused[i] for s in warm]) for i, seg in enumerate(SEGMENTS)}
-        b_all = np.stack([s.gyr_bias for s in warm])  # (N, 7, 3)
-        bias = {seg: np.zeros(3) if seg in absent else np.median(b_all[have[seg], i], axis=0)
-                for i, seg in enumerate(SEGMENTS)}
-        gyr_c = {seg: gyr[seg] - bias[seg] for seg in SEGMENTS}
-        rate = 1.0 / float(np.median(np.diff(t)))
+        if self.opts.warmup_refine and not data.absent:
+            start = data.t[-1] + self.opts.warmup_refine_wait * (data.t[-1] - data.t[0])
+            job = _in_background(self._identify_warmup, data, name="warm-up")
+            self._warmup_job = _WarmupJob(warm, data, job, start)
+            return []
+        return self._start(warm, data, self._identify_warmup(data))
+
+    def _start_from_job(self) -> list[JointAngles]:
+        """Start from the background warm-up identification (waits for it if it is not done)."""
+        job = self._warmup_job
+        self._warmup_job = None
+        return self._start(job.warm, job.data, job.future.result())
+
+    def _identify_warmup(self, data: _WarmupData) -> tuple[init.BodyInit, init.BodyInit, float]:
+        """Heading alignment and (self-calibration) identification of the warm-up buffer, then the
+        batch LM refinement (``warmup_refine``) when every IMU streamed and the knees fit the model.
+        Returns (algebraic, refined, CPU seconds); without a refinement both are the algebraic one.
+        Reads only options and known statics (it runs on a background thread)."""
+        import time
+
+        c0 = time.thread_time()
+        known = self.known
+        axes_known = None if known is None else {n: a for n, a in known.axes.items()
+                                                 if not n.startswith("hip")}
+        bi = init.initialise(data.t, data.acc, data.gyr_c, data.Rf, data.rate, None if known is None
+                             else known.vectors, axes_known, absent=data.absent)
+        unfit = [k for k in ("knee_r", "knee_l") if k in bi.joints
+                 and bi.joints[k].axis_ratio > KNEE_HINGE_MAX_RATIO]
+        if not self.opts.warmup_refine or data.absent or unfit:
+            return bi, bi, time.thread_time() - c0
+        spk = max(1, int(round(data.rate / self.opts.keyframe_rate_hz)))
+        opts = SolveOptions(model=replace(self.opts.model, samples_per_keyframe=spk))
+        priors = None if known is None else priors_from_statics(known, opts.model)
+        window = WindowData(data.t, data.acc, data.gyr, data.bias)
+        try:
+            res = solve_window(window, data.Rf, priors, opts, known, initial=bi)
+        except RuntimeError as exc:  # GTSAM's numerical failures; the algebraic identification stands
+            log.warning("warm-up refinement failed (%s): streaming from the algebraic identification", exc)
+            return bi, bi, time.thread_time() - c0
+        if not res.converged:
+            log.warning("warm-up refinement did not converge: streaming from the algebraic identification")
+            return bi, bi, time.thread_time() - c0
+        log.info("warm-up refined by batch LM over %.1f s: %d iterations, %.1f s CPU",
+                 data.t[-1] - data.t[0], res.iterations, res.cpu_s)
+        axes = {n: res.statics.axes[n] for n in bi.axes if n in res.statics.axes}
+        refined = init.BodyInit(dict(res.R), dict(res.statics.vectors), axes, bi.joints)
+        return bi, refined, time.thread_time() - c0
+
+    def _catch_up(self, n: int) -> list[JointAngles]:
+        """Stream up to ``n`` buffered steps (the warm-up's first, with their heading offsets).
+
+        Their refined angles are emitted; live ones only from the step that empties the buffer on:
+        a live record promises the newest state, and these steps are seconds old (the refined
+        stream covers them)."""
+        out: list[JointAngles] = []
+        b = self._backlog
+        if b and not b[-1].arrival_s - b[0].arrival_s >= 0.5 * (b[-1].t_s - b[0].t_s):
+            n = len(b)  # a replay faster than real time (or no arrival times): no live deadline to keep
+        for _ in range(min(n, len(b))):
+            got = self._stream(b.popleft())
+            out += got if not self._backlog else [a for a in got if a.stage != "live"]
+            if self._warm_left:
+                self._warm_left -= 1
+                if not self._warm_left:
+                    self._warm_D = {}
+        return out
+
+    def _start(self, warm: list[GridStep], data: _WarmupData,
+               identified: tuple[init.BodyInit, init.BodyInit, float]) -> list[JointAngles]:
+        """Statics, frames and heading corrections from the warm-up identification (algebraic,
+        refined); the warm-up steps are then streamed (caught up)."""
+        import time
+
+        algebraic, bi, identify_cpu_s = identified
+
+        t0 = time.perf_counter()
+        t, acc, gyr_c, Rf, bias, absent, rate = (data.t, data.acc, data.gyr_c, data.Rf, data.bias,
+                                                 data.absent, data.rate)
+        self._absent_at_start = absent
         self.rate_hz = rate
         self._spk = max(1, int(round(rate / self.opts.keyframe_rate_hz)))
         self._live_every = max(1, int(round(rate / self.opts.live_rate_hz)))
@@ -640,8 +746,6 @@ class StreamingEstimator:
         # finds is not the gait flexion axis); knee and ankle axes carry over from the calibration
         axes_known = None if known is None else {n: a for n, a in known.axes.items()
                                                  if not n.startswith("hip")}
-        bi = init.initialise(t, acc, gyr_c, Rf, rate, None if known is None else known.vectors, axes_known,
-                             absent=absent)
         self._set_unpublished(absent)
         self._check_model_fit(bi)
         hip_ratios = [j.axis_ratio for k, j in bi.joints.items() if k.startswith("hip_")]
@@ -668,7 +772,10 @@ class StreamingEstimator:
         self._statics = Statics({n: np.asarray(v, float) for n, v in bi.vectors.items()},
                                 {n: np.asarray(v, float) for n, v in bi.axes.items()}, pelvis_up,
                                 dict(bias), {s: self._acc_bias[i] for i, s in enumerate(SEGMENTS)})
-        self._priors = StaticPriors(dict(self._statics.vectors), dict(self._statics.axes), vsig, asig)
+        # a calibration's accelerometer biases are held as in the offline solve (see
+        # NoiseParams.bias_acc_sigma_calibrated: a loose prior lets them absorb IMU tilt)
+        self._priors = StaticPriors(dict(self._statics.vectors), dict(self._statics.axes), vsig, asig,
+                                    None if known is None else nz.bias_acc_sigma_calibrated)
         M = frames.static_frames(self._statics.vectors, self._statics.axes, pelvis_up)
         if self._foot_M is None:
             self._foot_M = {f"foot_{s}": frames.foot_frame(bi.R[f"shank_{s}"], M[f"shank_{s}"],
@@ -685,9 +792,9 @@ class StreamingEstimator:
                                    axes_known, absent=absent, drift=False)
             self._D_fused = np.stack([held.R[seg][-1] @ Rf[seg][-1].T for seg in SEGMENTS])
             self._M_fused = self._held_frames(held, pelvis_up)
-        self.warmup_runtime_s = time.perf_counter() - t0
-        log.info("warm-up over %.1f s of data (%s): %.2f s", t[-1] - t[0], self.state.value,
-                 self.warmup_runtime_s)
+        self.warmup_runtime_s = identify_cpu_s + time.perf_counter() - t0
+        log.info("warm-up over %.1f s of data (%s): %.2f s (identification %.2f s CPU)", t[-1] - t[0],
+                 self.state.value, self.warmup_runtime_s, identify_cpu_s)
         self._stream_t0 = warm[-1].t_s
         # replay the buffered warm-up steps through the smoother, with per-step heading offsets
         out: list[JointAngles] = []
@@ -701,17 +808,23 @@ class StreamingEstimator:
                                       ro.motion_rate_rad_s)
         moving_frac = float(np.mean([bool(m) for m in self._warm_moving])) if self._warm_moving else 0.0
         if known is None and moving_frac >= ro.min_moving_fraction:
-            # the self-calibration is the reference of later mounting checks (same method, same biases)
+            # the self-calibration's algebraic identification is the reference of later mounting
+            # checks (same method, same biases; the batch refinement would differ from them by its
+            # own method's bias)
+            M_alg = frames.static_frames(algebraic.vectors, algebraic.axes, pelvis_up)
+            foot_alg = {f"foot_{s}": frames.foot_frame(algebraic.R[f"shank_{s}"], M_alg[f"shank_{s}"],
+                                                       algebraic.R[f"foot_{s}"]) for s in ("r", "l")}
             self._ref_ident = recal.Identified(
-                dict(self._statics.vectors), dict(self._statics.axes), np.asarray(pelvis_up, float),
-                dict(self._foot_M), np.stack([bi.R[seg][-1] for seg in SEGMENTS]),
+                {n: np.asarray(v, float) for n, v in algebraic.vectors.items()},
+                {n: np.asarray(v, float) for n, v in algebraic.axes.items()}, np.asarray(pelvis_up, float),
+                foot_alg, np.stack([algebraic.R[seg][-1] for seg in SEGMENTS]),
                 np.stack([Rf[seg][-1] for seg in SEGMENTS]), absent, 0.0, None,
-                {k: (float(j.rms_m_s2), float(j.axis_ratio)) for k, j in bi.joints.items()})
+                {k: (float(j.rms_m_s2), float(j.axis_ratio)) for k, j in algebraic.joints.items()})
         self._last_check_t = warm[-1].t_s
-        for s in warm:
-            out += self._stream(s)
-        self._warm_D = {}
-        return out
+        # the warm-up steps first, then those that arrived during a background refinement
+        self._backlog.extendleft(reversed(warm))
+        self._warm_left = len(warm)
+        return out + self._catch_up(self.opts.catchup_steps)
 
     def _set_unpublished(self, absent: frozenset[str]) -> None:
         """Columns never published, and columns flagged not observable, for IMUs absent at warm-up.
@@ -992,7 +1105,7 @@ class StreamingEstimator:
         axs = dict(p.axis_sigma)
         vs.update({n: ro.prior_vector_sigma_m for n in names_v})
         axs.update({n: ro.prior_axis_sigma_rad for n in names_a})
-        self._priors = StaticPriors(dict(st.vectors), dict(st.axes), vs, axs)
+        self._priors = StaticPriors(dict(st.vectors), dict(st.axes), vs, axs, p.acc_bias_sigma)
         # the moved IMUs start from the re-identification's alignment (a few degrees off): looser
         # anchor priors than the others' (see _add_anchor)
         self._anchor_loose = frozenset(changed - {"pelvis"})
@@ -1371,7 +1484,7 @@ class StreamingEstimator:
             cal = self._calibrated_names
             vsig.update({n: nz.vector_prior_sigma_calibrated for n in st.vectors if n in cal})
             asig.update({n: nz.axis_prior_sigma_calibrated for n in st.axes if n in cal})
-        self._priors = StaticPriors(dict(st.vectors), dict(st.axes), vsig, asig)
+        self._priors = StaticPriors(dict(st.vectors), dict(st.axes), vsig, asig, self._priors.acc_bias_sigma)
         # emit everything up to the newest keyframe as refined: the old window ends here
         out_kfs = list(self._kfs)
         out: list[JointAngles] = []
@@ -1502,8 +1615,8 @@ class StreamingEstimator:
                 for i in range(len(steps))]
 
 
-def _in_background(fn, *args) -> concurrent.futures.Future:
-    """``fn(*args)`` on a daemon thread (it never holds up the process's exit); its future."""
+def _in_background(fn, *args, name: str = "mounting-check") -> concurrent.futures.Future:
+    """``fn(*args)`` on a daemon thread named ``name`` (it never holds up the process's exit); its future."""
     fut: concurrent.futures.Future = concurrent.futures.Future()
 
     def work() -> None:
@@ -1512,8 +1625,48 @@ def _in_background(fn, *args) -> concurrent.futures.Future:
         except BaseException as exc:  # handed to the caller through the future
             fut.set_exception(exc)
 
-    threading.Thread(target=work, name="mounting-check", daemon=True).start()
+    threading.Thread(target=work, name=name, daemon=True).start()
     return fut
+
+
+@dataclass(frozen=True)
+class _WarmupData:
+    """The warm-up buffer as arrays (SEGMENTS keys): times (s), specific force (m/s²), raw and
+    bias-corrected rates (rad/s), fused orientations (IMU→nav), median fusion gyro bias (rad/s),
+    the IMUs absent from it and the grid rate (Hz). Gaps of present IMUs are bridged."""
+
+    t: np.ndarray
+    acc: dict[str, np.ndarray]
+    gyr: dict[str, np.ndarray]
+    gyr_c: dict[str, np.ndarray]
+    Rf: dict[str, np.ndarray]
+    bias: dict[str, np.ndarray]
+    absent: frozenset[str]
+    rate: float
+
+
+def _warmup_data(warm: list[GridStep]) -> _WarmupData:
+    t = np.array([s.t_s for s in warm])
+    have = {seg: np.array([seg not in s.missing for s in warm]) for seg in SEGMENTS}
+    absent = frozenset(seg for seg in SEGMENTS if have[seg].mean() < 1.0 - _WARMUP_MISSING_MAX)
+    acc = {seg: _bridge(t, np.stack([s.acc[i] for s in warm]), have[seg]) for i, seg in enumerate(SEGMENTS)}
+    gyr = {seg: _bridge(t, np.stack([s.gyr[i] for s in warm]), have[seg]) for i, seg in enumerate(SEGMENTS)}
+    Rf = {seg: np.stack([s.R_fused[i] for s in warm]) for i, seg in enumerate(SEGMENTS)}
+    b_all = np.stack([s.gyr_bias for s in warm])  # (N, 7, 3)
+    bias = {seg: np.zeros(3) if seg in absent else np.median(b_all[have[seg], i], axis=0)
+            for i, seg in enumerate(SEGMENTS)}
+    gyr_c = {seg: gyr[seg] - bias[seg] for seg in SEGMENTS}
+    return _WarmupData(t, acc, gyr, gyr_c, Rf, bias, absent, 1.0 / float(np.median(np.diff(t))))
+
+
+@dataclass
+class _WarmupJob:
+    """A warm-up identification running on a background thread; streaming starts at ``start_t_s``."""
+
+    warm: list[GridStep]
+    data: _WarmupData
+    future: concurrent.futures.Future
+    start_t_s: float
 
 
 def _bridge(t: np.ndarray, x: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -110,6 +110,10 @@ def run_command(
                                        help="Fixed-lag window, s (default: the configuration's, else 4)."),
     hip_drift: bool = typer.Option(True, "--hip-drift/--no-hip-drift",
                                    help="Streaming hip I/E drift detector + soft factor."),
+    warmup_refine: bool = typer.Option(
+        True, "--warmup-refine/--no-warmup-refine",
+        help="Refine the warm-up by the offline solve's batch LM before streaming (angles start one "
+             "warm-up length later; without it they start sooner but less accurate)."),
 ) -> None:
     """Estimate joint angles from live ports or a recording, continuously."""
     from kinestream.estimator.streaming import StreamingEstimator, statics_from_doc
@@ -137,7 +141,8 @@ def run_command(
             state_dir = cfg.estimator.state_dir
     store = StateStore(state_dir) if state_dir is not None else None
     try:
-        opts = streaming_options(cfg, lag_s, selfcal_s=selfcal_s, init_s=init_s, hip_drift=hip_drift)
+        opts = streaming_options(cfg, lag_s, selfcal_s=selfcal_s, init_s=init_s, hip_drift=hip_drift,
+                                 warmup_refine=warmup_refine)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--lag-s") from None
     statics, foot, cal_state = None, None, CalibrationState.CALIBRATED

@@ -21,12 +21,15 @@ from kinestream.state_store import StateStore
 
 @pytest.fixture(scope="module")
 def replay_run(sim_treadmill, tmp_path_factory):
-    """One self-calibrating replay of the simulated recording: (stats, csv path, records, health)."""
+    """One self-calibrating replay of the simulated recording: (stats, csv path, records, health).
+
+    Without the warm-up's batch refinement: with it the live stream of this 14 s recording would
+    start one warm-up length later, leaving too little of it to compare (test_warmup_refinement)."""
     from kinestream.estimator.streaming import StreamingOptions
 
     out = tmp_path_factory.mktemp("run")
     records, health = [], []
-    est = StreamingEstimator(StreamingOptions(selfcal_s=5.0, quality_every_s=3.0))
+    est = StreamingEstimator(StreamingOptions(selfcal_s=5.0, quality_every_s=3.0, warmup_refine=False))
     csv = CsvListener(out / "angles.csv")
     pipe = Pipeline(open_recording(sim_treadmill / "recording.kcap"), est,
                     [csv, CallbackListener(records.append, health.append)],
@@ -122,6 +125,35 @@ def test_a_knee_that_is_no_hinge_is_named_and_its_leg_flagged(sim_treadmill):
     # measured: 0.6 (knee) and 1.6 (hip) deg without the flapping shank, 6.1 and 2.0 with it
     assert errs["knee_flexion_l"] < 10.0 and errs["hip_flexion_l"] < 4.0
     assert errs["hip_flexion_r"] < 4.0  # fused thigh and pelvis orientations (measured 2.8 deg)
+
+
+def test_warmup_refinement(sim_treadmill, replay_run):
+    """The warm-up refined by the batch LM (on a background thread; streaming starts one warm-up
+    length after the buffer): the refined stream still covers the recording from its first step,
+    live angles start after that wait, and the hips are closer to the truth than from the algebraic
+    identification alone (the replay_run fixture, same recording and options otherwise)."""
+    from kinestream.estimator.streaming import StreamingOptions
+
+    records = []
+    est = StreamingEstimator(StreamingOptions(selfcal_s=5.0, quality_every_s=3.0))
+    Pipeline(open_recording(sim_treadmill / "recording.kcap"), est, [CallbackListener(records.append)]).run()
+    ref = [r for r in records if r.stage == "refined"]
+    live = [r for r in records if r.stage == "live"]
+    t = np.array([r.t_s for r in ref])
+    assert t[0] < 0.01 and np.all(np.diff(t) > 0) and abs(len(t) / (t[-1] - t[0]) - 200.0) < 3.0
+    assert live and live[0].t_s >= 2 * est.warmup_data_s - 0.05
+    tt, truth = read_angle_csv(sim_treadmill / "truth.csv")
+
+    def hip_errors(recs):
+        rs = [r for r in recs if r.stage == "refined"]
+        errs = {e.column: e.rel_rmse for e in angle_errors(np.array([r.t_s for r in rs]),
+                                                             np.array([r.angles_deg for r in rs]), tt, truth)}
+        return np.array([errs[c] for c in ("hip_flexion_r", "hip_adduction_r", "hip_flexion_l",
+                                           "hip_adduction_l")])
+
+    # measured: 0.66/0.91/0.62/0.91 deg refined, 1.21/1.83/0.69/0.88 from the algebraic identification
+    refined, algebraic = hip_errors(records), hip_errors(replay_run[2])
+    assert np.all(refined < 1.2) and refined.mean() < algebraic.mean() - 0.2, (refined, algebraic)
 
 
 def test_refined_matches_live_closely_on_the_same_steps(replay_run):

@@ -60,7 +60,7 @@ def sigterm_run(sim_treadmill, tmp_path_factory):
     out = tmp_path_factory.mktemp("sigterm")
     csv = out / "angles.csv"
     p = _run("run", str(sim_treadmill / "recording.kcap"), "--no-zenoh", "-o", str(csv), "--speed", "1.0",
-             "--selfcal-s", "6", "--state-dir", str(out / "state"))
+             "--selfcal-s", "6", "--no-warmup-refine", "--state-dir", str(out / "state"))
     deadline = time.monotonic() + 90
     while _last_time(csv) < 6.5 and time.monotonic() < deadline and p.poll() is None:
         time.sleep(0.2)
@@ -130,7 +130,7 @@ def test_publishes_live_and_health_over_unix_socket(sim_treadmill, tmp_path):
     sock = Path(tempfile.mkdtemp(prefix="ks", dir="/tmp"))
     ep = f"unixsock-stream/{sock}/z.sock"
     p = _run("run", str(sim_treadmill / "recording.kcap"), "--speed", "1.0", "--selfcal-s", "4",
-             "--zenoh-listen", ep, "--box-id", "boxtest")
+             "--no-warmup-refine", "--zenoh-listen", ep, "--box-id", "boxtest")
     got: dict[str, list] = {"live": [], "health": []}
     session = None
     try:
