@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from kinestream.conventions import SEGMENTS
+from kinestream.conventions import JOINTS, SEGMENTS
 from kinestream.estimator import frames, init
 
 log = logging.getLogger(__name__)
@@ -83,6 +83,16 @@ class RecalibrationOptions:
             buffer and its result is applied this much data time after the buffer was taken (waiting
             for the thread only if it is not done by then): the live output never stalls on it, and a
             replay gives the same result however fast it runs, s.
+        monitor: run the continuous hinge-residual monitor (:class:`SlipMonitor`), which starts a
+            slip check as soon as an IMU's rates stop fitting its hinge axes.
+        monitor_block_s: the monitor's normalised residual is computed per block of this length, s.
+        monitor_min_rate_rad_s: a block counts only when the RMS rate of the joint's two IMUs
+            (root of the mean of ``|w_p|² + |w_d|²``) is at least this, rad/s (stops and standing
+            carry no hinge information).
+        monitor_short_blocks: the short statistic is the median of this many newest counted blocks.
+        monitor_long_blocks / monitor_min_blocks: the baseline is the median of up to this many
+            newest counted blocks (at least ``monitor_min_blocks`` before the monitor can trip).
+        monitor_ratio: a joint trips when its short statistic exceeds this times its baseline.
     """
 
     enabled: bool = True
@@ -109,6 +119,13 @@ class RecalibrationOptions:
     anchor_heading_sigma_rad: float = 0.1
     settle_s: float = 10.0
     check_delay_s: float = 15.0
+    monitor: bool = True
+    monitor_block_s: float = 1.0
+    monitor_min_rate_rad_s: float = 1.0
+    monitor_short_blocks: int = 7
+    monitor_long_blocks: int = 120
+    monitor_min_blocks: int = 20
+    monitor_ratio: float = 1.25
 
 
 class DonningDetector:
@@ -267,6 +284,164 @@ class StepBuffer:
         o = self._order()
         return (self.t[o].copy(), self.acc[o].copy(), self.gyr[o].copy(), self.R[o].copy(),
                 self.missing[o].copy())
+
+
+#: Per joint (``JOINTS`` order): the hinge axis names in its proximal and distal IMU frames.
+HINGE_AXES: tuple[tuple[str, str], ...] = tuple(
+    ("hip@pelvis" if j.name == "hip" else f"{j.key}@{j.proximal}", f"{j.key}@{j.distal}") for j in JOINTS)
+_PROX = np.array([SEGMENTS.index(j.proximal) for j in JOINTS])
+_DIST = np.array([SEGMENTS.index(j.distal) for j in JOINTS])
+
+
+def hinge_residual(w_p: np.ndarray, w_d: np.ndarray, k_p: np.ndarray, k_d: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Orientation-free hinge residual of joints with proximal / distal rates ``w_p`` / ``w_d``
+    ((..., 3), rad/s, each in its IMU frame) and unit hinge axes ``k_p`` / ``k_d`` (IMU frames).
+
+    About a hinge the two segments' rates differ only by a rate about the common axis, so their
+    components perpendicular to it have the same length: ``e = |w_p × k_p| - |w_d × k_d|`` is zero
+    whatever the orientations (Seel, Schauer & Raisch 2012, the hinge constraint of their joint-axis
+    identification). An IMU turned on its segment by θ about a direction across its hinge axis
+    makes its own term read the rate about the true axis times up to sin θ. Returns ``e`` (rad/s)
+    and the signal power ``|w_p|² + |w_d|²`` ((rad/s)²) it is normalised with.
+    """
+    e = np.linalg.norm(np.cross(w_p, k_p), axis=-1) - np.linalg.norm(np.cross(w_d, k_d), axis=-1)
+    return e, np.einsum("...i,...i->...", w_p, w_p) + np.einsum("...i,...i->...", w_d, w_d)
+
+
+def suspects_of(rise: dict[str, float], tripped: tuple[str, ...]) -> frozenset[str]:
+    """The IMU(s) that explain the joints (``knee_r`` ...) in ``tripped``.
+
+    ``rise``: per monitored joint, the relative change of its residual (short statistic over
+    baseline, minus one). An IMU turned on its segment changes the residual of every joint it
+    belongs to (a thigh: hip and knee; a shank: knee and ankle; the pelvis: both hips). A hinge
+    joint's rises; a hip's, whose baseline holds the rates of its other two DOFs, may fall as well
+    (the misread flexion rate adds to them as a vector). So among the IMUs of the tripped joints the
+    one whose joints changed most on average is named (several on a tie).
+    """
+    by_key = {j.key: j for j in JOINTS}
+    cand = {seg for k in tripped for seg in (by_key[k].proximal, by_key[k].distal)}
+    score = {seg: float(np.mean([abs(rise[j]) for j in SEGMENT_JOINTS[seg] if j in rise])) for seg in cand}
+    best = max(score.values())
+    return frozenset(seg for seg, v in score.items() if v >= best)
+
+
+@dataclass(frozen=True)
+class MonitorTrip:
+    """A trip of :class:`SlipMonitor`: time (s), the joints whose residual rose, the suspected IMUs,
+    and per tripped joint the short statistic and the baseline (residual RMS over signal RMS)."""
+
+    t_s: float
+    joints: tuple[str, ...]
+    segments: frozenset[str]
+    short: dict[str, float]
+    baseline: dict[str, float]
+
+    def summary(self) -> dict:
+        """JSON-safe view for health."""
+        return {"t_s": round(self.t_s, 3), "joints": list(self.joints),
+                "segments": [s for s in SEGMENTS if s in self.segments],
+                "short": {j: round(v, 3) for j, v in self.short.items()},
+                "baseline": {j: round(v, 3) for j, v in self.baseline.items()}}
+
+
+class SlipMonitor:
+    """Continuous check that each joint's IMU rates still fit the current hinge axes.
+
+    Per grid step (:meth:`push`, bias-corrected rates of the seven IMUs) and joint it accumulates
+    the :func:`hinge_residual` power ``e²`` and the signal power ``s²``; per block of
+    ``monitor_block_s`` the ratio ``sqrt(sum e² / sum s²)`` (residual RMS over signal RMS,
+    dimensionless, so walking speed does not change it) is one value, kept only when the joint
+    moved (RMS rate at least ``monitor_min_rate_rad_s``). Per joint a ring of the newest
+    ``monitor_long_blocks`` values holds its baseline (median) and the newest
+    ``monitor_short_blocks`` its short statistic (median): a transient (a stop, a turn, a stumble)
+    of fewer than half the short blocks does not move it, a slip of an IMU raises it within a few
+    blocks of walking. A joint *trips* when its short statistic exceeds ``monitor_ratio`` times
+    its baseline; :meth:`push` then returns a :class:`MonitorTrip` naming the IMU
+    whose joints rose most (:func:`suspects_of`). Memory is bounded (6 rings); per step the cost is
+    a few vector operations.
+    """
+
+    def __init__(self, opts: RecalibrationOptions | None = None) -> None:
+        self.opts = opts if opts is not None else RecalibrationOptions()
+        n = len(JOINTS)
+        self._kp = np.zeros((n, 3))
+        self._kd = np.zeros((n, 3))
+        self._on = np.zeros(n, bool)
+        self._ring = np.full((n, max(1, self.opts.monitor_long_blocks)), np.nan)
+        self.trips = 0
+        self.last_trip: MonitorTrip | None = None
+        self.reset()
+
+    def set_axes(self, axes: dict[str, np.ndarray], skip: frozenset[str] = frozenset()) -> None:
+        """Current hinge axes (unit, IMU frames, :data:`HINGE_AXES` names); joints with an IMU in
+        ``skip`` (absent, or not described by the model) are not monitored."""
+        for i, (j, (a_p, a_d)) in enumerate(zip(JOINTS, HINGE_AXES, strict=True)):
+            self._on[i] = a_p in axes and a_d in axes and not {j.proximal, j.distal} & skip
+            if self._on[i]:
+                self._kp[i] = np.asarray(axes[a_p], float)
+                self._kd[i] = np.asarray(axes[a_d], float)
+
+    def reset(self) -> None:
+        """Forget the baseline (new statics, a donning, or a residual level the mounting check found
+        to be no mounting change)."""
+        self._ring[:] = np.nan
+        self._count = np.zeros(len(JOINTS), int)
+        self._block_t0 = math.nan
+        self._e2 = np.zeros(len(JOINTS))
+        self._s2 = np.zeros(len(JOINTS))
+        self._n = np.zeros(len(JOINTS), int)
+
+    def push(self, t_s: float, rates_rad_s: np.ndarray, present: np.ndarray) -> MonitorTrip | None:
+        """One step: ``rates_rad_s`` (7, 3) bias-corrected rates (IMU frames, rad/s), ``present``
+        (7,) which IMUs have data. Returns a trip at the end of a block, else None."""
+        if math.isnan(self._block_t0):
+            self._block_t0 = t_s
+        e, s2 = hinge_residual(rates_rad_s[_PROX], rates_rad_s[_DIST], self._kp, self._kd)
+        ok = self._on & present[_PROX] & present[_DIST]
+        self._e2 += np.where(ok, e * e, 0.0)
+        self._s2 += np.where(ok, s2, 0.0)
+        self._n += ok
+        if t_s - self._block_t0 < self.opts.monitor_block_s:
+            return None
+        moved = (self._n > 0) & (self._s2 >= self._n * self.opts.monitor_min_rate_rad_s ** 2)
+        r = np.full(len(JOINTS), np.nan)
+        r[moved] = np.sqrt(self._e2[moved] / self._s2[moved])
+        self._block_t0 = t_s
+        self._e2[:] = 0.0
+        self._s2[:] = 0.0
+        self._n[:] = 0
+        return self.push_block(t_s, r)
+
+    def push_block(self, t_s: float, r: np.ndarray) -> MonitorTrip | None:
+        """One block's residual ratio per joint ((6,), NaN: not counted); a trip or None."""
+        o = self.opts
+        counted = np.isfinite(r)
+        if not counted.any():
+            return None
+        # each joint's row holds its own counted blocks, newest first (a joint not counted in this
+        # block is not shifted)
+        self._ring[counted] = np.roll(self._ring[counted], 1, axis=1)
+        self._ring[counted, 0] = r[counted]
+        self._count[counted] = np.minimum(self._ring.shape[1], self._count[counted] + 1)
+        armed = counted & (self._count >= max(o.monitor_min_blocks, o.monitor_short_blocks))
+        if not armed.any():
+            return None
+        short = np.median(self._ring[armed, :o.monitor_short_blocks], axis=1)
+        base = np.nanmedian(self._ring[armed], axis=1)
+        hit = short > o.monitor_ratio * base
+        if not hit.any():
+            return None
+        idx = np.flatnonzero(armed)[hit]
+        keys = tuple(JOINTS[i].key for i in idx)
+        rise = {JOINTS[i].key: float(v)
+                for i, v in zip(np.flatnonzero(armed), short / base - 1.0, strict=True)}
+        trip = MonitorTrip(t_s, keys, suspects_of(rise, keys),
+                           {JOINTS[i].key: float(v) for i, v in zip(idx, short[hit], strict=True)},
+                           {JOINTS[i].key: float(v) for i, v in zip(idx, base[hit], strict=True)})
+        self.trips += 1
+        self.last_trip = trip
+        return trip
 
 
 @dataclass
@@ -442,6 +617,7 @@ def quality_score(q: dict[str, tuple[float, float]]) -> float:
     return float(np.mean([r for r, _ in q.values()]) + np.mean([h for _, h in q.values()]))
 
 
-__all__ = ["SEGMENT_AXES", "SEGMENT_AXIS", "SEGMENT_JOINTS", "SEGMENT_VECTORS", "DonningDetector",
-           "Identified", "MountingComparison", "RecalibrationOptions", "StepBuffer", "compare_mountings",
-           "identify", "mounting_frame", "plausible", "quality_ok", "quality_score"]
+__all__ = ["HINGE_AXES", "SEGMENT_AXES", "SEGMENT_AXIS", "SEGMENT_JOINTS", "SEGMENT_VECTORS",
+           "DonningDetector", "Identified", "MonitorTrip", "MountingComparison", "RecalibrationOptions",
+           "SlipMonitor", "StepBuffer", "compare_mountings", "hinge_residual", "identify", "mounting_frame",
+           "plausible", "quality_ok", "quality_score", "suspects_of"]

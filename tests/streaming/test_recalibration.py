@@ -22,10 +22,13 @@ from kinestream.estimator.recalibration import (
     DonningDetector,
     Identified,
     RecalibrationOptions,
+    SlipMonitor,
     StepBuffer,
     compare_mountings,
+    hinge_residual,
     identify,
     mounting_frame,
+    suspects_of,
 )
 
 
@@ -204,6 +207,106 @@ def test_quality_and_plausibility_gates_make_a_check_inconclusive(subject_static
     v3 = dict(vec, **{"pelvis>hip_l": np.array([0.4, 0.0, -0.1])})  # a hip centre 40 cm away
     cmp = compare_mountings(vec, axes, up, as_identified(v3, axes, up, good), o, ref_quality=good)
     assert "pelvis" in cmp.inconclusive and "pelvis" not in cmp.changed
+
+
+# ------------------------------------------------------------------------------------ slip monitor
+def test_hinge_residual_is_orientation_free_and_sees_a_turned_sensor():
+    rng = np.random.default_rng(1)
+    k = np.array([1.0, 0.0, 0.0])  # hinge axis, nav
+    Qp, Qd = Rotation.random(2, random_state=2).as_matrix()  # IMU -> nav of the two segments
+    w_p_nav = rng.normal(0.0, 1.0, (200, 3))
+    w_d_nav = w_p_nav + rng.normal(0.0, 3.0, (200, 1)) * k  # a hinge: only a rate about k added
+    w_p, w_d = w_p_nav @ Qp, w_d_nav @ Qd  # in the IMU frames (Q^T w, row-wise)
+    e, s2 = hinge_residual(w_p, w_d, Qp.T @ k, Qd.T @ k)
+    assert np.max(np.abs(e)) < 1e-9
+    np.testing.assert_allclose(s2, np.sum(w_p ** 2, axis=1) + np.sum(w_d ** 2, axis=1))
+    # the distal IMU turned 25 deg about the segment's long axis (nav z, across the hinge axis)
+    Qd2 = Rotation.from_euler("z", 25.0, degrees=True).as_matrix() @ Qd
+    e, _ = hinge_residual(w_p, w_d_nav @ Qd2, Qp.T @ k, Qd.T @ k)
+    assert np.sqrt(np.mean(e ** 2)) > 0.25 * np.sqrt(np.mean(np.sum(w_d_nav ** 2, axis=1)))
+
+
+def test_suspects_are_the_imus_whose_joints_rose_most():
+    calm = {f"{j}_{s}": 0.0 for j in ("hip", "knee", "ankle") for s in "rl"}
+    # a thigh raises its knee and (less: the hip is no hinge) its hip; the knee trips first
+    assert suspects_of(dict(calm, hip_r=0.15, knee_r=0.5), ("knee_r",)) == {"thigh_r"}
+    assert suspects_of(dict(calm, knee_l=0.5, ankle_l=0.3), ("knee_l",)) == {"shank_l"}
+    assert suspects_of(dict(calm, ankle_r=0.5), ("ankle_r",)) == {"foot_r"}  # not its shank
+    assert suspects_of(dict(calm, hip_r=0.4, hip_l=0.4), ("hip_r", "hip_l")) == {"pelvis"}
+    # the hip not monitored (no pelvis data): the thigh is judged by its knee alone
+    rise = dict(calm, knee_r=0.5)
+    del rise["hip_r"]
+    assert suspects_of(rise, ("knee_r",)) == {"thigh_r"}
+
+
+def _walk_rates(t: np.ndarray, rng, Q: np.ndarray, noise: float = 0.05) -> np.ndarray:
+    """(N, 7, 3) IMU-frame rates of a chain whose knees and ankles are hinges about nav x and whose
+    hips add some adduction; IMU -> nav rotations ``Q`` (N, 7, 3, 3)."""
+    x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    f = 2.0 * math.pi * t[:, None]
+    w = np.zeros((len(t), 7, 3))
+    w[:, 0] = 0.3 * np.sin(f) * y + 0.2 * np.cos(2 * f) * x
+    for s, ph in (("r", 0.0), ("l", math.pi)):
+        th, sh, ft = (SEGMENTS.index(f"{seg}_{s}") for seg in ("thigh", "shank", "foot"))
+        w[:, th] = w[:, 0] + 2.0 * np.sin(f + ph) * x + 0.4 * np.sin(f + ph + 1.0) * y
+        w[:, sh] = w[:, th] + 3.0 * np.sin(f + ph + 0.8) * x
+        w[:, ft] = w[:, sh] + 2.5 * np.sin(2 * f + ph) * x
+    w += rng.normal(0.0, noise, w.shape)
+    return np.einsum("nsji,nsj->nsi", Q, w)  # Q^T w
+
+
+def _monitor_axes(Q0: np.ndarray) -> dict[str, np.ndarray]:
+    from kinestream.estimator.recalibration import HINGE_AXES
+
+    x = np.array([1.0, 0.0, 0.0])
+    return {n: Q0[SEGMENTS.index(n.split("@")[1])].T @ x for pair in HINGE_AXES for n in pair}
+
+
+def _run_monitor(mon: SlipMonitor, t: np.ndarray, w: np.ndarray) -> list:
+    present = np.ones(7, bool)
+    trips = ((tk, mon.push(tk, wk, present)) for tk, wk in zip(t, w, strict=True))
+    return [(tk, trip) for tk, trip in trips if trip is not None]
+
+
+def test_slip_monitor_trips_on_a_step_of_the_residual_and_names_the_imu():
+    rng = np.random.default_rng(4)
+    t = np.arange(0.0, 120.0, 0.01)
+    Q0 = Rotation.random(7, random_state=5).as_matrix()
+    Q = np.broadcast_to(Q0, (len(t), 7, 3, 3)).copy()
+    t_slip = 80.0
+    th = SEGMENTS.index("thigh_r")
+    Q[t >= t_slip, th] = Rotation.from_euler("z", 15.0, degrees=True).as_matrix() @ Q0[th]
+    w = _walk_rates(t, rng, Q)
+    mon = SlipMonitor(RecalibrationOptions())
+    mon.set_axes(_monitor_axes(Q0))
+    trips = _run_monitor(mon, t, w)
+    assert trips, "no trip"
+    t_trip, trip = trips[0]
+    assert t_slip < t_trip <= t_slip + 5.0
+    assert trip.segments == {"thigh_r"} and "knee_r" in trip.joints
+    assert all(trip.short[j] > trip.baseline[j] for j in trip.joints)
+    assert mon.trips == len(trips) and mon.last_trip is trips[-1][1]
+
+
+def test_slip_monitor_ignores_bursts_and_stops():
+    """A 2 s stumble (large rates off the hinges) and a 20 s stop are not a slip."""
+    rng = np.random.default_rng(6)
+    t = np.arange(0.0, 150.0, 0.01)
+    Q0 = Rotation.random(7, random_state=7).as_matrix()
+    w = _walk_rates(t, rng, np.broadcast_to(Q0, (len(t), 7, 3, 3)))
+    burst = (t >= 70.0) & (t < 72.0)
+    w[burst] += rng.normal(0.0, 2.0, w[burst].shape)
+    stop = (t >= 100.0) & (t < 120.0)
+    w[stop] = rng.normal(0.0, 0.05, w[stop].shape)  # standing: sensor noise and sway only
+    mon = SlipMonitor(RecalibrationOptions())
+    mon.set_axes(_monitor_axes(Q0))
+    assert _run_monitor(mon, t, w) == []
+    # the same burst lasting longer than half the short window is a step for the monitor
+    w2 = _walk_rates(t, rng, np.broadcast_to(Q0, (len(t), 7, 3, 3)))
+    long_burst = (t >= 70.0) & (t < 76.0)
+    w2[long_burst] += rng.normal(0.0, 2.0, w2[long_burst].shape)
+    mon.reset()
+    assert _run_monitor(mon, t, w2)
 
 
 # ------------------------------------------------------------------------------------ on a simulated walk
