@@ -293,37 +293,39 @@ _PROX = np.array([SEGMENTS.index(j.proximal) for j in JOINTS])
 _DIST = np.array([SEGMENTS.index(j.distal) for j in JOINTS])
 
 
-def hinge_residual(w_p: np.ndarray, w_d: np.ndarray, k_p: np.ndarray, k_d: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Orientation-free hinge residual of joints with proximal / distal rates ``w_p`` / ``w_d``
+def hinge_terms(w_p: np.ndarray, w_d: np.ndarray, k_p: np.ndarray, k_d: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Orientation-free hinge test of joints with proximal / distal rates ``w_p`` / ``w_d``
     ((..., 3), rad/s, each in its IMU frame) and unit hinge axes ``k_p`` / ``k_d`` (IMU frames).
 
     About a hinge the two segments' rates differ only by a rate about the common axis, so their
-    components perpendicular to it have the same length: ``e = |w_p × k_p| - |w_d × k_d|`` is zero
-    whatever the orientations (Seel, Schauer & Raisch 2012, the hinge constraint of their joint-axis
+    components perpendicular to it have the same length: the residual ``e = a_p - a_d`` of the
+    off-axis rates ``a_p = |w_p × k_p|`` and ``a_d = |w_d × k_d|`` is zero whatever the
+    orientations (Seel, Schauer & Raisch 2012, the hinge constraint of their joint-axis
     identification). An IMU turned on its segment by θ about a direction across its hinge axis
-    makes its own term read the rate about the true axis times up to sin θ. Returns ``e`` (rad/s)
-    and the signal power ``|w_p|² + |w_d|²`` ((rad/s)²) it is normalised with.
+    reads the rate about the true axis into its own off-axis rate (times up to sin θ). Returns
+    ``a_p``, ``a_d`` (rad/s) and the signal power ``|w_p|² + |w_d|²`` ((rad/s)²) they are
+    normalised with.
     """
-    e = np.linalg.norm(np.cross(w_p, k_p), axis=-1) - np.linalg.norm(np.cross(w_d, k_d), axis=-1)
-    return e, np.einsum("...i,...i->...", w_p, w_p) + np.einsum("...i,...i->...", w_d, w_d)
+    pp, dd = (w_p * w_p).sum(-1), (w_d * w_d).sum(-1)
+    cp, cd = (w_p * k_p).sum(-1), (w_d * k_d).sum(-1)
+    # |w × k|² = |w|² - (w·k)² for a unit k (cheaper than the cross product on the per-step path)
+    return np.sqrt(np.maximum(pp - cp * cp, 0.0)), np.sqrt(np.maximum(dd - cd * cd, 0.0)), pp + dd
 
 
-def suspects_of(rise: dict[str, float], tripped: tuple[str, ...]) -> frozenset[str]:
-    """The IMU(s) that explain the joints (``knee_r`` ...) in ``tripped``.
+def suspects_of(rise_p: dict[str, float], rise_d: dict[str, float]) -> frozenset[str]:
+    """The IMUs that explain the tripped joints (``knee_r`` ...; the keys of both dicts).
 
-    ``rise``: per monitored joint, the relative change of its residual (short statistic over
-    baseline, minus one). An IMU turned on its segment changes the residual of every joint it
-    belongs to (a thigh: hip and knee; a shank: knee and ankle; the pelvis: both hips). A hinge
-    joint's rises; a hip's, whose baseline holds the rates of its other two DOFs, may fall as well
-    (the misread flexion rate adds to them as a vector). So among the IMUs of the tripped joints the
-    one whose joints changed most on average is named (several on a tie).
+    ``rise_p`` / ``rise_d``: per joint, the relative change (short statistic over baseline, minus
+    one) of its proximal / distal IMU's off-axis rate (:func:`hinge_terms`). An IMU turned on its
+    segment reads part of its own flexion rate into its off-axis rate, at every joint it belongs
+    to, while the other IMU of the joint reads as before. The misread rate adds to the segment's own
+    off-axis rate as a vector, so that term may rise or (where the two are correlated over the
+    stride) fall: each joint names the IMU whose term changed more.
     """
     by_key = {j.key: j for j in JOINTS}
-    cand = {seg for k in tripped for seg in (by_key[k].proximal, by_key[k].distal)}
-    score = {seg: float(np.mean([abs(rise[j]) for j in SEGMENT_JOINTS[seg] if j in rise])) for seg in cand}
-    best = max(score.values())
-    return frozenset(seg for seg, v in score.items() if v >= best)
+    return frozenset(by_key[k].proximal if abs(rise_p[k]) >= abs(rise_d[k]) else by_key[k].distal
+                     for k in rise_p)
 
 
 @dataclass(frozen=True)
@@ -349,17 +351,17 @@ class SlipMonitor:
     """Continuous check that each joint's IMU rates still fit the current hinge axes.
 
     Per grid step (:meth:`push`, bias-corrected rates of the seven IMUs) and joint it accumulates
-    the :func:`hinge_residual` power ``e²`` and the signal power ``s²``; per block of
-    ``monitor_block_s`` the ratio ``sqrt(sum e² / sum s²)`` (residual RMS over signal RMS,
-    dimensionless, so walking speed does not change it) is one value, kept only when the joint
-    moved (RMS rate at least ``monitor_min_rate_rad_s``). Per joint a ring of the newest
-    ``monitor_long_blocks`` values holds its baseline (median) and the newest
-    ``monitor_short_blocks`` its short statistic (median): a transient (a stop, a turn, a stumble)
+    the :func:`hinge_terms`: the residual power ``e²``, the two off-axis powers ``a_p²``, ``a_d²``
+    and the signal power ``s²``. Per block of ``monitor_block_s`` each gives one ratio
+    ``sqrt(sum x² / sum s²)`` (dimensionless, so walking speed does not change it), kept only when
+    the joint moved (RMS rate at least ``monitor_min_rate_rad_s``). Per joint a ring of the newest
+    ``monitor_long_blocks`` blocks holds the baseline (median) and the newest
+    ``monitor_short_blocks`` the short statistic (median): a transient (a stop, a turn, a stumble)
     of fewer than half the short blocks does not move it, a slip of an IMU raises it within a few
-    blocks of walking. A joint *trips* when its short statistic exceeds ``monitor_ratio`` times
-    its baseline; :meth:`push` then returns a :class:`MonitorTrip` naming the IMU
-    whose joints rose most (:func:`suspects_of`). Memory is bounded (6 rings); per step the cost is
-    a few vector operations.
+    blocks of walking. A joint *trips* when its short residual ratio exceeds ``monitor_ratio``
+    times its baseline; :meth:`push` then returns a :class:`MonitorTrip` naming, per tripped joint,
+    the IMU whose off-axis rate changed (:func:`suspects_of`). Memory is bounded (6 rings of
+    ``3 × monitor_long_blocks`` values); per step the cost is a few vector operations.
     """
 
     def __init__(self, opts: RecalibrationOptions | None = None) -> None:
@@ -368,7 +370,8 @@ class SlipMonitor:
         self._kp = np.zeros((n, 3))
         self._kd = np.zeros((n, 3))
         self._on = np.zeros(n, bool)
-        self._ring = np.full((n, max(1, self.opts.monitor_long_blocks)), np.nan)
+        #: per joint, the block ratios (residual, proximal, distal off-axis rate), newest first
+        self._ring = np.full((n, 3, max(1, self.opts.monitor_long_blocks)), np.nan)
         self.trips = 0
         self.last_trip: MonitorTrip | None = None
         self.reset()
@@ -388,8 +391,7 @@ class SlipMonitor:
         self._ring[:] = np.nan
         self._count = np.zeros(len(JOINTS), int)
         self._block_t0 = math.nan
-        self._e2 = np.zeros(len(JOINTS))
-        self._s2 = np.zeros(len(JOINTS))
+        self._sums = np.zeros((len(JOINTS), 4))  # e², a_p², a_d², s²
         self._n = np.zeros(len(JOINTS), int)
 
     def push(self, t_s: float, rates_rad_s: np.ndarray, present: np.ndarray) -> MonitorTrip | None:
@@ -397,48 +399,49 @@ class SlipMonitor:
         (7,) which IMUs have data. Returns a trip at the end of a block, else None."""
         if math.isnan(self._block_t0):
             self._block_t0 = t_s
-        e, s2 = hinge_residual(rates_rad_s[_PROX], rates_rad_s[_DIST], self._kp, self._kd)
+        a_p, a_d, s2 = hinge_terms(rates_rad_s[_PROX], rates_rad_s[_DIST], self._kp, self._kd)
         ok = self._on & present[_PROX] & present[_DIST]
-        self._e2 += np.where(ok, e * e, 0.0)
-        self._s2 += np.where(ok, s2, 0.0)
+        e = a_p - a_d
+        self._sums += np.stack([e * e, a_p * a_p, a_d * a_d, s2], axis=1) * ok[:, None]
         self._n += ok
         if t_s - self._block_t0 < self.opts.monitor_block_s:
             return None
-        moved = (self._n > 0) & (self._s2 >= self._n * self.opts.monitor_min_rate_rad_s ** 2)
-        r = np.full(len(JOINTS), np.nan)
-        r[moved] = np.sqrt(self._e2[moved] / self._s2[moved])
+        s2_sum = self._sums[:, 3]
+        moved = (self._n > 0) & (s2_sum >= self._n * self.opts.monitor_min_rate_rad_s ** 2)
+        r = np.full((len(JOINTS), 3), np.nan)
+        r[moved] = np.sqrt(self._sums[moved, :3] / s2_sum[moved, None])
         self._block_t0 = t_s
-        self._e2[:] = 0.0
-        self._s2[:] = 0.0
+        self._sums[:] = 0.0
         self._n[:] = 0
         return self.push_block(t_s, r)
 
     def push_block(self, t_s: float, r: np.ndarray) -> MonitorTrip | None:
-        """One block's residual ratio per joint ((6,), NaN: not counted); a trip or None."""
+        """One block's ratios per joint ((6, 3): residual, proximal and distal off-axis rate, each
+        over the signal RMS; NaN rows: not counted); a trip or None."""
         o = self.opts
-        counted = np.isfinite(r)
+        counted = np.isfinite(r[:, 0])
         if not counted.any():
             return None
-        # each joint's row holds its own counted blocks, newest first (a joint not counted in this
+        # each joint's rows hold its own counted blocks, newest first (a joint not counted in this
         # block is not shifted)
-        self._ring[counted] = np.roll(self._ring[counted], 1, axis=1)
-        self._ring[counted, 0] = r[counted]
-        self._count[counted] = np.minimum(self._ring.shape[1], self._count[counted] + 1)
+        self._ring[counted] = np.roll(self._ring[counted], 1, axis=2)
+        self._ring[counted, :, 0] = r[counted]
+        self._count[counted] = np.minimum(self._ring.shape[2], self._count[counted] + 1)
         armed = counted & (self._count >= max(o.monitor_min_blocks, o.monitor_short_blocks))
         if not armed.any():
             return None
-        short = np.median(self._ring[armed, :o.monitor_short_blocks], axis=1)
-        base = np.nanmedian(self._ring[armed], axis=1)
-        hit = short > o.monitor_ratio * base
+        short = np.median(self._ring[armed, :, :o.monitor_short_blocks], axis=2)  # (n, 3)
+        base = np.nanmedian(self._ring[armed], axis=2)
+        hit = short[:, 0] > o.monitor_ratio * base[:, 0]
         if not hit.any():
             return None
         idx = np.flatnonzero(armed)[hit]
         keys = tuple(JOINTS[i].key for i in idx)
-        rise = {JOINTS[i].key: float(v)
-                for i, v in zip(np.flatnonzero(armed), short / base - 1.0, strict=True)}
-        trip = MonitorTrip(t_s, keys, suspects_of(rise, keys),
-                           {JOINTS[i].key: float(v) for i, v in zip(idx, short[hit], strict=True)},
-                           {JOINTS[i].key: float(v) for i, v in zip(idx, base[hit], strict=True)})
+        rise = short[hit] / base[hit] - 1.0
+        trip = MonitorTrip(t_s, keys, suspects_of(dict(zip(keys, rise[:, 1], strict=True)),
+                                                  dict(zip(keys, rise[:, 2], strict=True))),
+                           dict(zip(keys, short[hit, 0].tolist(), strict=True)),
+                           dict(zip(keys, base[hit, 0].tolist(), strict=True)))
         self.trips += 1
         self.last_trip = trip
         return trip
@@ -619,5 +622,5 @@ def quality_score(q: dict[str, tuple[float, float]]) -> float:
 
 __all__ = ["HINGE_AXES", "SEGMENT_AXES", "SEGMENT_AXIS", "SEGMENT_JOINTS", "SEGMENT_VECTORS",
            "DonningDetector", "Identified", "MonitorTrip", "MountingComparison", "RecalibrationOptions",
-           "SlipMonitor", "StepBuffer", "compare_mountings", "hinge_residual", "identify", "mounting_frame",
+           "SlipMonitor", "StepBuffer", "compare_mountings", "hinge_terms", "identify", "mounting_frame",
            "plausible", "quality_ok", "quality_score", "suspects_of"]

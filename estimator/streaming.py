@@ -507,6 +507,7 @@ class StreamingEstimator:
         self._last_present: frozenset[str] = frozenset(SEGMENTS)
         # donning / slip (see the module docstring of estimator/recalibration.py)
         self._donning = recal.DonningDetector(self.opts.recal)
+        self._monitor = recal.SlipMonitor(self.opts.recal)
         self._rbuf: recal.StepBuffer | None = None
         self._ref_ident: recal.Identified | None = None
         self._pending: str | None = None  # None, "donning" or "slip"
@@ -822,7 +823,8 @@ class StreamingEstimator:
                 "doffings": self._donning.doffings, "sensors_off": self._donning.off,
                 "mounting_checks": self.mounting_checks, "check_cpu_s": round(self.check_cpu_s, 3),
                 "pending": self._pending, "suspects": sorted(self._suspects),
-                "last": self.last_recalibration}
+                "last": self.last_recalibration, "monitor_trips": self._monitor.trips,
+                "last_trip": None if self._monitor.last_trip is None else self._monitor.last_trip.summary()}
 
     def _watch_mounting(self, step: GridStep) -> list[JointAngles]:
         """Every ``_watch_every``-th grid step (the re-identification buffer's rate,
@@ -839,6 +841,8 @@ class StreamingEstimator:
             self._set_recal_flags(step.t_s)
         if ev is not None:
             self._check = None  # a check of the buffer before the sensors came off means nothing now
+        if ev is not None:
+            self._monitor.reset()
         if ev == "donned":
             log.warning("movement again at %.1f s after the sensors were at rest: new donning; the "
                         "mountings are checked on the next %.0f s of movement", step.t_s, ro.buffer_s)
@@ -846,6 +850,10 @@ class StreamingEstimator:
             self._rbuf.clear()
             self._buffer_from = step.t_s + ro.don_skip_s
             self._set_recal_flags(step.t_s)
+        if ro.monitor and self._pending is None and not self._donning.off and self._ref_ident is not None:
+            trip = self._monitor.push(step.t_s, w, present)
+            if trip is not None:
+                self._on_trip(step, trip)
         buf = self._rbuf
         if step.t_s < self._buffer_from:
             return []
@@ -869,6 +877,21 @@ class StreamingEstimator:
             snapshot = copy.deepcopy(buf)  # the buffer keeps filling while the thread works
             self._check = (step.t_s, _in_background(recal.identify, snapshot, self._absent_at_start))
         return []
+
+    def _on_trip(self, step: GridStep, trip: recal.MonitorTrip) -> None:
+        """The hinge-residual monitor tripped: the suspected IMUs' joints are flagged at once and a
+        slip check starts on a buffer from now (a check of a buffer from before is dropped: it would
+        mix the two mountings)."""
+        ro = self.opts.recal
+        log.warning("%s: rates no longer fit the hinge axes at %.1f s (residual ratio %s, baseline %s); "
+                    "joints flagged not observable, mounting check on the next %.0f s of movement",
+                    ", ".join(s for s in SEGMENTS if s in trip.segments), step.t_s,
+                    {j: round(v, 2) for j, v in trip.short.items()},
+                    {j: round(v, 2) for j, v in trip.baseline.items()}, ro.buffer_s)
+        self._pending, self._suspects, self._attempts = "slip", trip.segments, 0
+        self._check = None
+        self._rbuf.clear()
+        self._set_recal_flags(step.t_s)
 
     def _set_recal_flags(self, t_s: float) -> None:
         """Columns flagged not observable: all while the sensors are off or a donning is being checked,
@@ -930,6 +953,9 @@ class StreamingEstimator:
             self._rbuf.clear()
             return []
         self._pending, self._suspects = None, frozenset()
+        # the residual level is learnt again: from the new statics, or as the normal level of
+        # mountings the check found unchanged (so one such level does not trip again and again)
+        self._monitor.reset()
         if pending == "donning" and changed:
             # a donning re-straps the whole body: an IMU the checks could not decide on is taken as moved
             changed = changed | cmp.inconclusive
@@ -1021,6 +1047,7 @@ class StreamingEstimator:
     def _update_M(self) -> None:
         st = self._statics
         self._M = self._frames(st.vectors, st.axes, st.pelvis_up, self._R_last, self._foot_M)
+        self._monitor.set_axes(st.axes, self._absent_at_start | self._unfit_segs)
 
     def _frames(self, vectors: dict, axes: dict, pelvis_up: np.ndarray, R_last: np.ndarray | None,
                 foot_M: dict[str, np.ndarray]) -> np.ndarray:

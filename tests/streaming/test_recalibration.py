@@ -25,7 +25,7 @@ from kinestream.estimator.recalibration import (
     SlipMonitor,
     StepBuffer,
     compare_mountings,
-    hinge_residual,
+    hinge_terms,
     identify,
     mounting_frame,
     suspects_of,
@@ -217,26 +217,27 @@ def test_hinge_residual_is_orientation_free_and_sees_a_turned_sensor():
     w_p_nav = rng.normal(0.0, 1.0, (200, 3))
     w_d_nav = w_p_nav + rng.normal(0.0, 3.0, (200, 1)) * k  # a hinge: only a rate about k added
     w_p, w_d = w_p_nav @ Qp, w_d_nav @ Qd  # in the IMU frames (Q^T w, row-wise)
-    e, s2 = hinge_residual(w_p, w_d, Qp.T @ k, Qd.T @ k)
-    assert np.max(np.abs(e)) < 1e-9
+    a_p, a_d, s2 = hinge_terms(w_p, w_d, Qp.T @ k, Qd.T @ k)
+    assert np.max(np.abs(a_p - a_d)) < 1e-9
     np.testing.assert_allclose(s2, np.sum(w_p ** 2, axis=1) + np.sum(w_d ** 2, axis=1))
-    # the distal IMU turned 25 deg about the segment's long axis (nav z, across the hinge axis)
+    # the distal IMU turned 25 deg about the segment's long axis (nav z, across the hinge axis):
+    # its own off-axis rate takes up its flexion rate, the proximal one's is unchanged
     Qd2 = Rotation.from_euler("z", 25.0, degrees=True).as_matrix() @ Qd
-    e, _ = hinge_residual(w_p, w_d_nav @ Qd2, Qp.T @ k, Qd.T @ k)
-    assert np.sqrt(np.mean(e ** 2)) > 0.25 * np.sqrt(np.mean(np.sum(w_d_nav ** 2, axis=1)))
+    a_p2, a_d2, _ = hinge_terms(w_p, w_d_nav @ Qd2, Qp.T @ k, Qd.T @ k)
+    np.testing.assert_allclose(a_p2, a_p)
+    rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
+    assert rms(a_d2) > 1.3 * rms(a_d)
+    assert rms(a_p2 - a_d2) > 0.25 * rms(np.linalg.norm(w_d_nav - w_p_nav, axis=1))
 
 
-def test_suspects_are_the_imus_whose_joints_rose_most():
-    calm = {f"{j}_{s}": 0.0 for j in ("hip", "knee", "ankle") for s in "rl"}
-    # a thigh raises its knee and (less: the hip is no hinge) its hip; the knee trips first
-    assert suspects_of(dict(calm, hip_r=0.15, knee_r=0.5), ("knee_r",)) == {"thigh_r"}
-    assert suspects_of(dict(calm, knee_l=0.5, ankle_l=0.3), ("knee_l",)) == {"shank_l"}
-    assert suspects_of(dict(calm, ankle_r=0.5), ("ankle_r",)) == {"foot_r"}  # not its shank
-    assert suspects_of(dict(calm, hip_r=0.4, hip_l=0.4), ("hip_r", "hip_l")) == {"pelvis"}
-    # the hip not monitored (no pelvis data): the thigh is judged by its knee alone
-    rise = dict(calm, knee_r=0.5)
-    del rise["hip_r"]
-    assert suspects_of(rise, ("knee_r",)) == {"thigh_r"}
+def test_suspects_are_the_imus_whose_off_axis_rate_rose():
+    # per tripped joint: the change of its proximal and of its distal IMU's off-axis rate
+    assert suspects_of({"knee_r": 0.8}, {"knee_r": 0.05}) == {"thigh_r"}
+    assert suspects_of({"knee_r": -0.4}, {"knee_r": 0.05}) == {"thigh_r"}  # a fall counts as well
+    assert suspects_of({"knee_l": 0.0, "ankle_l": 0.9}, {"knee_l": 1.1, "ankle_l": 0.1}) == {"shank_l"}
+    assert suspects_of({"ankle_r": 0.02}, {"ankle_r": 0.7}) == {"foot_r"}
+    assert suspects_of({"hip_r": 0.5, "hip_l": 0.4}, {"hip_r": 0.0, "hip_l": 0.1}) == {"pelvis"}
+    assert suspects_of({"hip_r": 0.5, "knee_r": 0.6}, {"hip_r": 0.0, "knee_r": 0.0}) == {"pelvis", "thigh_r"}
 
 
 def _walk_rates(t: np.ndarray, rng, Q: np.ndarray, noise: float = 0.05) -> np.ndarray:
@@ -390,6 +391,7 @@ def test_normal_walk_never_triggers():
     h = est.recalibration_health()
     assert h["mounting_checks"] >= 6  # checked every 30 s of movement
     assert h["recalibrations"] == 0 and h["donnings"] == 0 and h["pending"] is None
+    assert h["monitor_trips"] == 0 and h["last_trip"] is None
     assert pl.last_health["smoother"]["recalibration"]["recalibrations"] == 0
 
 
@@ -429,22 +431,28 @@ def test_slipped_thigh_sensor_is_recalibrated_alone():
     from kinestream.sources import ArraySource
 
     t_slip = 60.0
-    # suspected at the check after the slip, confirmed on the next buffer; each result is applied
-    # check_delay_s (15 s) after its buffer was taken
+    # the hinge-residual monitor trips a few seconds after the slip (the periodic check would come
+    # at 150 s), the check on the following 30 s buffer confirms it, applied check_delay_s (15 s) later
     res = simulate("treadmill", 180.0, seed=3, slips=(Slip("thigh_r", t_slip, math.radians(25.0)),))
-    opts = StreamingOptions(recal=RecalibrationOptions(slip_check_s=30.0))
-    est, pl, t, A, obs = _run(ArraySource(to_recording(res)), opts)
+    est, pl, t, A, obs = _run(ArraySource(to_recording(res)), StreamingOptions())
     h = est.recalibration_health()
     assert h["recalibrations"] == 1, h
+    assert h["monitor_trips"] == 1 and h["last_trip"]["segments"] == ["thigh_r"], h
+    t_trip = h["last_trip"]["t_s"]
+    assert t_slip < t_trip <= t_slip + 10.0
     last = h["last"]
     assert last["reason"] == "slip" and last["segments"] == ["thigh_r"]
     assert last["angle_deg"]["thigh_r"] == pytest.approx(25.0, abs=5.0)
-    assert t_slip < last["t_s"] < t_slip + 100.0
+    assert t_trip < last["t_s"] < t_trip + 60.0
+    # from the trip to the re-calibration the thigh's joints are flagged (the refined stream lags
+    # the data by the smoother's window, so it is flagged from before the trip)
+    right_hip_knee = [i for i, c in enumerate(ANGLE_COLUMNS)
+                      if c.endswith("_r") and c.startswith(("hip", "knee"))]
+    flagged = (t > t_trip) & (t < last["t_s"] - 6.0)
+    assert flagged.any() and not obs[flagged][:, right_hip_knee].any()
     tt, truth = res.truth.t_s, res.truth.angles_deg
     before = _rel_rmse(t, A, tt, truth, (35.0, t_slip))
     after = _rel_rmse(t, A, tt, truth, (last["t_s"] + 15.0, tt[-1]))
-    right_hip_knee = [i for i, c in enumerate(ANGLE_COLUMNS)
-                      if c.endswith("_r") and c.startswith(("hip", "knee"))]
     assert np.all(after[right_hip_knee] < before[right_hip_knee] + 1.5), (before, after)
     # the other IMUs kept their statics: the left leg is as accurate as before
     left = [i for i, c in enumerate(ANGLE_COLUMNS) if c.endswith("_l")]
@@ -461,4 +469,4 @@ def test_shared_recordings_never_trigger(recordings_dir, name):
     est, pl, t, A, obs = _run(open_recording(recordings_dir / name / "recording.kcap"), opts)
     h = est.recalibration_health()
     assert h["mounting_checks"] >= 2
-    assert h["recalibrations"] == 0 and h["donnings"] == 0, h
+    assert h["recalibrations"] == 0 and h["donnings"] == 0 and h["monitor_trips"] == 0, h
