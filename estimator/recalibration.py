@@ -13,6 +13,9 @@ the pure logic; :class:`~kinestream.estimator.streaming.StreamingEstimator` call
   grid steps: specific force, bias-corrected rate, fused orientation, missing flags.
 * :func:`identify`: re-identification of vectors and axes on the buffer with
   :func:`kinestream.estimator.init.initialise` (the warm-up's batch identification).
+* :class:`SlipMonitor`: continuous per-step test that each joint's rates still fit the current
+  hinge axes (:func:`hinge_terms`, residual ratio per 1 s block, short median against a long
+  median baseline); a trip names the IMU(s) (:func:`suspects_of`) and starts a slip check early.
 * :func:`compare_mountings`: per IMU, a mounting-invariant comparison of two sets of statics. Each
   IMU gets a *mounting frame* built only from quantities fixed to that IMU (its hinge axis and the
   direction between its joint centres, or the pelvis up direction): a sensor that did not move on
@@ -313,19 +316,28 @@ def hinge_terms(w_p: np.ndarray, w_d: np.ndarray, k_p: np.ndarray, k_d: np.ndarr
     return np.sqrt(np.maximum(pp - cp * cp, 0.0)), np.sqrt(np.maximum(dd - cd * cd, 0.0)), pp + dd
 
 
-def suspects_of(rise_p: dict[str, float], rise_d: dict[str, float]) -> frozenset[str]:
-    """The IMUs that explain the tripped joints (``knee_r`` ...; the keys of both dicts).
+def suspects_of(rise_p: dict[str, float], rise_d: dict[str, float], tripped: tuple[str, ...]
+                ) -> frozenset[str]:
+    """The IMU(s) that explain the ``tripped`` joints (``knee_r`` ...).
 
-    ``rise_p`` / ``rise_d``: per joint, the relative change (short statistic over baseline, minus
-    one) of its proximal / distal IMU's off-axis rate (:func:`hinge_terms`). An IMU turned on its
-    segment reads part of its own flexion rate into its off-axis rate, at every joint it belongs
-    to, while the other IMU of the joint reads as before. The misread rate adds to the segment's own
-    off-axis rate as a vector, so that term may rise or (where the two are correlated over the
-    stride) fall: each joint names the IMU whose term changed more.
+    ``rise_p`` / ``rise_d``: per monitored joint, the relative change (short statistic over
+    baseline, minus one) of its proximal / distal IMU's off-axis rate (:func:`hinge_terms`). An IMU
+    turned on its segment reads part of its own flexion rate into its off-axis rate at every joint
+    it belongs to, while the other IMU of each joint reads as before. The misread rate adds to the
+    segment's own off-axis rate as a vector, so that term may rise or (where the two are correlated
+    over the stride) fall. Of the IMUs of the tripped joints, the one whose off-axis rates changed
+    most (mean magnitude over its joints) is named, several on a tie.
     """
     by_key = {j.key: j for j in JOINTS}
-    return frozenset(by_key[k].proximal if abs(rise_p[k]) >= abs(rise_d[k]) else by_key[k].distal
-                     for k in rise_p)
+
+    def score(seg: str) -> float:
+        own = [abs(rise_p[k]) if by_key[k].proximal == seg else abs(rise_d[k])
+               for k in SEGMENT_JOINTS[seg] if k in rise_p]
+        return float(np.mean(own))
+
+    cand = {seg: score(seg) for k in tripped for seg in (by_key[k].proximal, by_key[k].distal)}
+    best = max(cand.values())
+    return frozenset(seg for seg, v in cand.items() if v >= best)
 
 
 @dataclass(frozen=True)
@@ -359,8 +371,8 @@ class SlipMonitor:
     ``monitor_short_blocks`` the short statistic (median): a transient (a stop, a turn, a stumble)
     of fewer than half the short blocks does not move it, a slip of an IMU raises it within a few
     blocks of walking. A joint *trips* when its short residual ratio exceeds ``monitor_ratio``
-    times its baseline; :meth:`push` then returns a :class:`MonitorTrip` naming, per tripped joint,
-    the IMU whose off-axis rate changed (:func:`suspects_of`). Memory is bounded (6 rings of
+    times its baseline; :meth:`push` then returns a :class:`MonitorTrip` naming the IMU whose
+    off-axis rates changed most (:func:`suspects_of`). Memory is bounded (6 rings of
     ``3 × monitor_long_blocks`` values); per step the cost is a few vector operations.
     """
 
@@ -437,9 +449,10 @@ class SlipMonitor:
             return None
         idx = np.flatnonzero(armed)[hit]
         keys = tuple(JOINTS[i].key for i in idx)
-        rise = short[hit] / base[hit] - 1.0
-        trip = MonitorTrip(t_s, keys, suspects_of(dict(zip(keys, rise[:, 1], strict=True)),
-                                                  dict(zip(keys, rise[:, 2], strict=True))),
+        names = [JOINTS[i].key for i in np.flatnonzero(armed)]
+        rise = short / base - 1.0
+        trip = MonitorTrip(t_s, keys, suspects_of(dict(zip(names, rise[:, 1], strict=True)),
+                                                  dict(zip(names, rise[:, 2], strict=True)), keys),
                            dict(zip(keys, short[hit, 0].tolist(), strict=True)),
                            dict(zip(keys, base[hit, 0].tolist(), strict=True)))
         self.trips += 1

@@ -230,14 +230,30 @@ def test_hinge_residual_is_orientation_free_and_sees_a_turned_sensor():
     assert rms(a_p2 - a_d2) > 0.25 * rms(np.linalg.norm(w_d_nav - w_p_nav, axis=1))
 
 
-def test_suspects_are_the_imus_whose_off_axis_rate_rose():
-    # per tripped joint: the change of its proximal and of its distal IMU's off-axis rate
-    assert suspects_of({"knee_r": 0.8}, {"knee_r": 0.05}) == {"thigh_r"}
-    assert suspects_of({"knee_r": -0.4}, {"knee_r": 0.05}) == {"thigh_r"}  # a fall counts as well
-    assert suspects_of({"knee_l": 0.0, "ankle_l": 0.9}, {"knee_l": 1.1, "ankle_l": 0.1}) == {"shank_l"}
-    assert suspects_of({"ankle_r": 0.02}, {"ankle_r": 0.7}) == {"foot_r"}
-    assert suspects_of({"hip_r": 0.5, "hip_l": 0.4}, {"hip_r": 0.0, "hip_l": 0.1}) == {"pelvis"}
-    assert suspects_of({"hip_r": 0.5, "knee_r": 0.6}, {"hip_r": 0.0, "knee_r": 0.0}) == {"pelvis", "thigh_r"}
+def test_suspects_are_the_imus_whose_off_axis_rates_changed():
+    """Per joint the change of its proximal and of its distal IMU's off-axis rate (measured at the
+    trips of simulated 25 deg slips, rounded); the IMU whose own terms changed most is named."""
+    calm = {f"{j}_{s}": 0.0 for j in ("hip", "knee", "ankle") for s in "rl"}
+    # thigh_r: its term at the knee (proximal) and at the hip (distal) changed, the shank's did not
+    p, d = dict(calm, knee_r=0.06, ankle_r=0.01), dict(calm, hip_r=0.08, ankle_r=-0.05)
+    assert suspects_of(p, d, ("knee_r",)) == {"thigh_r"}
+    # a fall counts as a change
+    assert suspects_of(dict(p, knee_r=-0.06), d, ("knee_r",)) == {"thigh_r"}
+    # shank_r: its terms at the knee (distal) and the ankle (proximal)
+    p, d = dict(calm, ankle_r=0.14), dict(calm, knee_r=0.26, ankle_r=-0.08)
+    assert suspects_of(p, d, ("ankle_r",)) == {"shank_r"}
+    assert suspects_of(p, d, ("knee_r", "ankle_r")) == {"shank_r"}
+    # foot_r: only its term at the ankle
+    p, d = dict(calm, ankle_r=-0.02, knee_r=-0.01), dict(calm, ankle_r=0.06)
+    assert suspects_of(p, d, ("ankle_r",)) == {"foot_r"}
+    # the pelvis: its terms at both hips
+    assert suspects_of(dict(calm, hip_r=0.3, hip_l=0.2), calm, ("hip_r",)) == {"pelvis"}
+    # a hip not monitored (no pelvis data): the thigh is judged by its knee alone
+    p = dict(calm, knee_r=0.2)
+    del p["hip_r"]
+    d = dict(calm)
+    del d["hip_r"]
+    assert suspects_of(p, d, ("knee_r",)) == {"thigh_r"}
 
 
 def _walk_rates(t: np.ndarray, rng, Q: np.ndarray, noise: float = 0.05) -> np.ndarray:
