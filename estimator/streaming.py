@@ -841,7 +841,6 @@ class StreamingEstimator:
             self._set_recal_flags(step.t_s)
         if ev is not None:
             self._check = None  # a check of the buffer before the sensors came off means nothing now
-        if ev is not None:
             self._monitor.reset()
         if ev == "donned":
             log.warning("movement again at %.1f s after the sensors were at rest: new donning; the "

@@ -1,9 +1,10 @@
 """Donning / doffing and sensor slip: detection logic, mounting comparison, and the streaming re-calibration.
 
-The default tests exercise the pure logic (:mod:`kinestream.estimator.recalibration`) and one
-re-identification on a simulated walk with a slipped thigh sensor. The end-to-end demonstrations
-through the pipeline (minutes of data) are ``slow``: a normal walk never triggers, a re-donning after
-a pause is detected and re-calibrated back to the accuracy before, a slipped thigh sensor is detected
+The default tests exercise the pure logic (:mod:`kinestream.estimator.recalibration`, the slip
+monitor's statistic on synthetic rates among it) and one re-identification on a simulated walk with
+a slipped thigh sensor. The end-to-end demonstrations through the pipeline (minutes of data) are
+``slow``: a normal walk never triggers, a re-donning after a pause is detected and re-calibrated
+back to the accuracy before, a slipped thigh sensor is flagged by the slip monitor within seconds
 and only its joints are re-calibrated, and the shared recordings never trigger.
 """
 
