@@ -1,9 +1,10 @@
 """Donning / doffing and sensor slip: detection logic, mounting comparison, and the streaming re-calibration.
 
-The default tests exercise the pure logic (:mod:`kinestream.estimator.recalibration`) and one
-re-identification on a simulated walk with a slipped thigh sensor. The end-to-end demonstrations
-through the pipeline (minutes of data) are ``slow``: a normal walk never triggers, a re-donning after
-a pause is detected and re-calibrated back to the accuracy before, a slipped thigh sensor is detected
+The default tests exercise the pure logic (:mod:`kinestream.estimator.recalibration`, the slip
+monitor's statistic on synthetic rates among it) and one re-identification on a simulated walk with
+a slipped thigh sensor. The end-to-end demonstrations through the pipeline (minutes of data) are
+``slow``: a normal walk never triggers, a re-donning after a pause is detected and re-calibrated
+back to the accuracy before, a slipped thigh sensor is flagged by the slip monitor within seconds
 and only its joints are re-calibrated, and the shared recordings never trigger.
 """
 
@@ -22,10 +23,13 @@ from kinestream.estimator.recalibration import (
     DonningDetector,
     Identified,
     RecalibrationOptions,
+    SlipMonitor,
     StepBuffer,
     compare_mountings,
+    hinge_terms,
     identify,
     mounting_frame,
+    suspects_of,
 )
 
 
@@ -206,6 +210,123 @@ def test_quality_and_plausibility_gates_make_a_check_inconclusive(subject_static
     assert "pelvis" in cmp.inconclusive and "pelvis" not in cmp.changed
 
 
+# ------------------------------------------------------------------------------------ slip monitor
+def test_hinge_residual_is_orientation_free_and_sees_a_turned_sensor():
+    rng = np.random.default_rng(1)
+    k = np.array([1.0, 0.0, 0.0])  # hinge axis, nav
+    Qp, Qd = Rotation.random(2, random_state=2).as_matrix()  # IMU -> nav of the two segments
+    w_p_nav = rng.normal(0.0, 1.0, (200, 3))
+    w_d_nav = w_p_nav + rng.normal(0.0, 3.0, (200, 1)) * k  # a hinge: only a rate about k added
+    w_p, w_d = w_p_nav @ Qp, w_d_nav @ Qd  # in the IMU frames (Q^T w, row-wise)
+    a_p, a_d, s2 = hinge_terms(w_p, w_d, Qp.T @ k, Qd.T @ k)
+    assert np.max(np.abs(a_p - a_d)) < 1e-9
+    np.testing.assert_allclose(s2, np.sum(w_p ** 2, axis=1) + np.sum(w_d ** 2, axis=1))
+    # the distal IMU turned 25 deg about the segment's long axis (nav z, across the hinge axis):
+    # its own off-axis rate takes up its flexion rate, the proximal one's is unchanged
+    Qd2 = Rotation.from_euler("z", 25.0, degrees=True).as_matrix() @ Qd
+    a_p2, a_d2, _ = hinge_terms(w_p, w_d_nav @ Qd2, Qp.T @ k, Qd.T @ k)
+    np.testing.assert_allclose(a_p2, a_p)
+    rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
+    assert rms(a_d2) > 1.3 * rms(a_d)
+    assert rms(a_p2 - a_d2) > 0.25 * rms(np.linalg.norm(w_d_nav - w_p_nav, axis=1))
+
+
+def test_suspects_are_the_imus_whose_off_axis_rates_changed():
+    """Per joint the change of its proximal and of its distal IMU's off-axis rate (measured at the
+    trips of simulated 25 deg slips, rounded); the IMU whose own terms changed most is named."""
+    calm = {f"{j}_{s}": 0.0 for j in ("hip", "knee", "ankle") for s in "rl"}
+    # thigh_r: its term at the knee (proximal) and at the hip (distal) changed, the shank's did not
+    p, d = dict(calm, knee_r=0.06, ankle_r=0.01), dict(calm, hip_r=0.08, ankle_r=-0.05)
+    assert suspects_of(p, d, ("knee_r",)) == {"thigh_r"}
+    # a fall counts as a change
+    assert suspects_of(dict(p, knee_r=-0.06), d, ("knee_r",)) == {"thigh_r"}
+    # shank_r: its terms at the knee (distal) and the ankle (proximal)
+    p, d = dict(calm, ankle_r=0.14), dict(calm, knee_r=0.26, ankle_r=-0.08)
+    assert suspects_of(p, d, ("ankle_r",)) == {"shank_r"}
+    assert suspects_of(p, d, ("knee_r", "ankle_r")) == {"shank_r"}
+    # foot_r: only its term at the ankle
+    p, d = dict(calm, ankle_r=-0.02, knee_r=-0.01), dict(calm, ankle_r=0.06)
+    assert suspects_of(p, d, ("ankle_r",)) == {"foot_r"}
+    # the pelvis: its terms at both hips
+    assert suspects_of(dict(calm, hip_r=0.3, hip_l=0.2), calm, ("hip_r",)) == {"pelvis"}
+    # a hip not monitored (no pelvis data): the thigh is judged by its knee alone
+    p = dict(calm, knee_r=0.2)
+    del p["hip_r"]
+    d = dict(calm)
+    del d["hip_r"]
+    assert suspects_of(p, d, ("knee_r",)) == {"thigh_r"}
+
+
+def _walk_rates(t: np.ndarray, rng, Q: np.ndarray, noise: float = 0.05) -> np.ndarray:
+    """(N, 7, 3) IMU-frame rates of a chain whose knees and ankles are hinges about nav x and whose
+    hips add some adduction; IMU -> nav rotations ``Q`` (N, 7, 3, 3)."""
+    x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    f = 2.0 * math.pi * t[:, None]
+    w = np.zeros((len(t), 7, 3))
+    w[:, 0] = 0.3 * np.sin(f) * y + 0.2 * np.cos(2 * f) * x
+    for s, ph in (("r", 0.0), ("l", math.pi)):
+        th, sh, ft = (SEGMENTS.index(f"{seg}_{s}") for seg in ("thigh", "shank", "foot"))
+        w[:, th] = w[:, 0] + 2.0 * np.sin(f + ph) * x + 0.4 * np.sin(f + ph + 1.0) * y
+        w[:, sh] = w[:, th] + 3.0 * np.sin(f + ph + 0.8) * x
+        w[:, ft] = w[:, sh] + 2.5 * np.sin(2 * f + ph) * x
+    w += rng.normal(0.0, noise, w.shape)
+    return np.einsum("nsji,nsj->nsi", Q, w)  # Q^T w
+
+
+def _monitor_axes(Q0: np.ndarray) -> dict[str, np.ndarray]:
+    from kinestream.estimator.recalibration import HINGE_AXES
+
+    x = np.array([1.0, 0.0, 0.0])
+    return {n: Q0[SEGMENTS.index(n.split("@")[1])].T @ x for pair in HINGE_AXES for n in pair}
+
+
+def _run_monitor(mon: SlipMonitor, t: np.ndarray, w: np.ndarray) -> list:
+    present = np.ones(7, bool)
+    trips = ((tk, mon.push(tk, wk, present)) for tk, wk in zip(t, w, strict=True))
+    return [(tk, trip) for tk, trip in trips if trip is not None]
+
+
+def test_slip_monitor_trips_on_a_step_of_the_residual_and_names_the_imu():
+    rng = np.random.default_rng(4)
+    t = np.arange(0.0, 120.0, 0.01)
+    Q0 = Rotation.random(7, random_state=5).as_matrix()
+    Q = np.broadcast_to(Q0, (len(t), 7, 3, 3)).copy()
+    t_slip = 80.0
+    th = SEGMENTS.index("thigh_r")
+    Q[t >= t_slip, th] = Rotation.from_euler("z", 15.0, degrees=True).as_matrix() @ Q0[th]
+    w = _walk_rates(t, rng, Q)
+    mon = SlipMonitor(RecalibrationOptions())
+    mon.set_axes(_monitor_axes(Q0))
+    trips = _run_monitor(mon, t, w)
+    assert trips, "no trip"
+    t_trip, trip = trips[0]
+    assert t_slip < t_trip <= t_slip + 5.0
+    assert trip.segments == {"thigh_r"} and "knee_r" in trip.joints
+    assert all(trip.short[j] > trip.baseline[j] for j in trip.joints)
+    assert mon.trips == len(trips) and mon.last_trip is trips[-1][1]
+
+
+def test_slip_monitor_ignores_bursts_and_stops():
+    """A 2 s stumble (large rates off the hinges) and a 20 s stop are not a slip."""
+    rng = np.random.default_rng(6)
+    t = np.arange(0.0, 150.0, 0.01)
+    Q0 = Rotation.random(7, random_state=7).as_matrix()
+    w = _walk_rates(t, rng, np.broadcast_to(Q0, (len(t), 7, 3, 3)))
+    burst = (t >= 70.0) & (t < 72.0)
+    w[burst] += rng.normal(0.0, 2.0, w[burst].shape)
+    stop = (t >= 100.0) & (t < 120.0)
+    w[stop] = rng.normal(0.0, 0.05, w[stop].shape)  # standing: sensor noise and sway only
+    mon = SlipMonitor(RecalibrationOptions())
+    mon.set_axes(_monitor_axes(Q0))
+    assert _run_monitor(mon, t, w) == []
+    # the same burst lasting longer than half the short window is a step for the monitor
+    w2 = _walk_rates(t, rng, np.broadcast_to(Q0, (len(t), 7, 3, 3)))
+    long_burst = (t >= 70.0) & (t < 76.0)
+    w2[long_burst] += rng.normal(0.0, 2.0, w2[long_burst].shape)
+    mon.reset()
+    assert _run_monitor(mon, t, w2)
+
+
 # ------------------------------------------------------------------------------------ on a simulated walk
 @pytest.fixture(scope="module")
 def slipped_walk_buffers():
@@ -287,6 +408,7 @@ def test_normal_walk_never_triggers():
     h = est.recalibration_health()
     assert h["mounting_checks"] >= 6  # checked every 30 s of movement
     assert h["recalibrations"] == 0 and h["donnings"] == 0 and h["pending"] is None
+    assert h["monitor_trips"] == 0 and h["last_trip"] is None
     assert pl.last_health["smoother"]["recalibration"]["recalibrations"] == 0
 
 
@@ -326,22 +448,28 @@ def test_slipped_thigh_sensor_is_recalibrated_alone():
     from kinestream.sources import ArraySource
 
     t_slip = 60.0
-    # suspected at the check after the slip, confirmed on the next buffer; each result is applied
-    # check_delay_s (15 s) after its buffer was taken
+    # the hinge-residual monitor trips a few seconds after the slip (the periodic check would come
+    # at 150 s), the check on the following 30 s buffer confirms it, applied check_delay_s (15 s) later
     res = simulate("treadmill", 180.0, seed=3, slips=(Slip("thigh_r", t_slip, math.radians(25.0)),))
-    opts = StreamingOptions(recal=RecalibrationOptions(slip_check_s=30.0))
-    est, pl, t, A, obs = _run(ArraySource(to_recording(res)), opts)
+    est, pl, t, A, obs = _run(ArraySource(to_recording(res)), StreamingOptions())
     h = est.recalibration_health()
     assert h["recalibrations"] == 1, h
+    assert h["monitor_trips"] == 1 and h["last_trip"]["segments"] == ["thigh_r"], h
+    t_trip = h["last_trip"]["t_s"]
+    assert t_slip < t_trip <= t_slip + 10.0
     last = h["last"]
     assert last["reason"] == "slip" and last["segments"] == ["thigh_r"]
     assert last["angle_deg"]["thigh_r"] == pytest.approx(25.0, abs=5.0)
-    assert t_slip < last["t_s"] < t_slip + 100.0
+    assert t_trip < last["t_s"] < t_trip + 60.0
+    # from the trip to the re-calibration the thigh's joints are flagged (the refined stream lags
+    # the data by the smoother's window, so it is flagged from before the trip)
+    right_hip_knee = [i for i, c in enumerate(ANGLE_COLUMNS)
+                      if c.endswith("_r") and c.startswith(("hip", "knee"))]
+    flagged = (t > t_trip) & (t < last["t_s"] - 6.0)
+    assert flagged.any() and not obs[flagged][:, right_hip_knee].any()
     tt, truth = res.truth.t_s, res.truth.angles_deg
     before = _rel_rmse(t, A, tt, truth, (35.0, t_slip))
     after = _rel_rmse(t, A, tt, truth, (last["t_s"] + 15.0, tt[-1]))
-    right_hip_knee = [i for i, c in enumerate(ANGLE_COLUMNS)
-                      if c.endswith("_r") and c.startswith(("hip", "knee"))]
     assert np.all(after[right_hip_knee] < before[right_hip_knee] + 1.5), (before, after)
     # the other IMUs kept their statics: the left leg is as accurate as before
     left = [i for i, c in enumerate(ANGLE_COLUMNS) if c.endswith("_l")]
@@ -358,4 +486,4 @@ def test_shared_recordings_never_trigger(recordings_dir, name):
     est, pl, t, A, obs = _run(open_recording(recordings_dir / name / "recording.kcap"), opts)
     h = est.recalibration_health()
     assert h["mounting_checks"] >= 2
-    assert h["recalibrations"] == 0 and h["donnings"] == 0, h
+    assert h["recalibrations"] == 0 and h["donnings"] == 0 and h["monitor_trips"] == 0, h
