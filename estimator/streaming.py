@@ -17,7 +17,10 @@ Phases (:class:`~kinestream.records.CalibrationState`):
 1. **warm-up** (state ``none``, no angles yet): ``init_s`` (with known statics) or ``selfcal_s``
    (self-calibration) seconds are buffered, then :func:`kinestream.estimator.init.initialise` aligns
    the IMU headings and, without known statics, identifies the IMU→joint vectors and hinge axes in
-   batch from that buffer.
+   batch from that buffer, and the offline solve's batch LM
+   (:func:`~kinestream.estimator.solve.solve_window`) refines both over the same buffer
+   (``warmup_refine``). This runs on a background thread; streaming starts ``warmup_refine_wait``
+   warm-up lengths after the buffer and catches up the steps that arrived meanwhile.
 2. **streaming**: a GTSAM ``IncrementalFixedLagSmoother`` (iSAM2 with marginalisation) runs on
    keyframes (``keyframe_rate_hz``) with the estimator's builders
    (:func:`~kinestream.estimator.bodymodel.add_imu_factor`,
