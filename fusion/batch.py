@@ -67,7 +67,7 @@ def _forward(flt: OrientationFilter, t, acc, gyr, flags) -> tuple[np.ndarray, ..
         if flt.initialized:
             q[i] = flt._q
             b[i] = flt._b
-            cov[i] = flt.kf.P  # filterpy replaces P on every predict/update, so no copy is needed
+            cov[i] = flt.P  # filterpy replaces P on every predict/update, so no copy is needed
             rest[i] = flt.at_rest
         else:
             cov[i] = nan_p
@@ -116,17 +116,22 @@ def _rts(hist: list[StepRecord]) -> tuple[np.ndarray, np.ndarray]:
     relative to the corrected state of step j is ``d_j = C_j (d_{j+1} + x_{j+1})`` with the gain
     ``C_j = P⁺_j F_{j+1}ᵀ (P⁻_{j+1})⁻¹``; ``x_{j+1}`` is the correction step j+1 injected, which turns an
     error relative to step j+1's corrected state into one relative to its predicted state (first order
-    in the attitude). Returns the smoothed errors (M, 6) and covariances (M, 6, 6) per record.
+    in the attitude). Returns the smoothed errors (M, n) and covariances (M, n, n) per record, n the
+    filter's error-state size (attitude, bias, low-pass lag).
     """
     m = len(hist)
-    d = np.zeros((m, 6))
-    Ps = np.empty((m, 6, 6))
+    n = hist[-1].P_post.shape[0]
+    d = np.zeros((m, n))
+    Ps = np.empty((m, n, n))
     Ps[-1] = hist[-1].P_post
     for j in range(m - 2, -1, -1):
         h, nx = hist[j], hist[j + 1]
         PFt = h.P_post if nx.F is None else h.P_post @ nx.F.T
         # C = P⁺ Fᵀ (P⁻)⁻¹, P⁻ symmetric: solve P⁻ Cᵀ = F P⁺
-        C = np.linalg.solve(nx.P_prior, PFt.T).T
+        try:
+            C = np.linalg.solve(nx.P_prior, PFt.T).T
+        except np.linalg.LinAlgError:  # a state known exactly (the lag of a low-pass just restarted)
+            C = np.linalg.lstsq(nx.P_prior, PFt.T, rcond=None)[0].T
         d[j] = C @ (d[j + 1] + nx.x)
         Pj = h.P_post + C @ (Ps[j + 1] - nx.P_prior) @ C.T
         Ps[j] = 0.5 * (Pj + Pj.T)
@@ -166,8 +171,8 @@ def _smooth(t: np.ndarray, qf: np.ndarray, bf: np.ndarray, Pf: np.ndarray, ok: n
     P = Pf.copy()
     qs = _quat_mul(_rotvec_to_quat(err[:, :3]), qf[idx])
     q[idx] = qs / np.linalg.norm(qs, axis=1, keepdims=True)
-    b[idx] = bf[idx] + err[:, 3:]
-    P[idx] = Ps[ji]
+    b[idx] = bf[idx] + err[:, 3:6]
+    P[idx] = Ps[ji, 0:6, 0:6]
     # rejected samples after the first valid one repeat the previous sample's output
     rej = np.flatnonzero(~ok & np.isfinite(qf[:, 0]))
     for i in rej:

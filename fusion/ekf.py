@@ -1,25 +1,33 @@
 """Per-IMU orientation filter: an error-state (multiplicative) EKF on filterpy, no magnetometer.
 
 Nominal state: orientation ``q`` (sensor → nav, unit quaternion, scalar first) and gyroscope bias ``b``
-(sensor frame, rad/s). Error state ``x = [δθ, δb]`` (6,), held in a :class:`filterpy.kalman.KalmanFilter`
+(sensor frame, rad/s). Error state ``x = [δθ, δb, s]`` (8,), held in a :class:`filterpy.kalman.KalmanFilter`
 (``kf.x``, ``kf.P``, ``kf.F``, ``kf.Q``, ``kf.H``, ``kf.R``):
 
 * ``δθ`` (rad) is a nav-frame (left) rotation error, ``R_true = Exp(δθ) · R(q)``; its x/y components are
   inclination, its z component is heading (unobservable without a magnetometer, a gauge);
-* ``δb = b_true − b`` (rad/s).
+* ``δb = b_true − b`` (rad/s);
+* ``s`` (2, ≈ rad) is the lag of the gravity low-pass: ``s = H_t δθ − lowpass(H_t δθ)`` with
+  ``H_t = [[0,−1,0], [1,0,0]]`` (how a tilt error shows in the horizontal gravity direction). The
+  low-pass measures the tilt error as it was over the last ``acc_lp_tau_s``, not as it is; taking it for
+  the current one (a white measurement of ``δθ``) put the Kalman gain's own lag on top of the
+  low-pass's after every turn.
 
 Every valid sample integrates the bias-corrected gyroscope in closed form (``q ← q ⊗ exp(½ ω dt)``, ``ω``
 the mean of the rates at both ends of the interval unless ``gyr_midpoint`` is False). Every
 ``update_period_s`` of sensor time the filter
 
-1. propagates the covariance, ``F = [[I, −∫R dt], [0, I]]`` (the integral by the trapezoid rule over the
-   period), ``Q = diag(σ_g² T I, σ_b² T I)``;
+1. propagates the covariance, ``F = [[I, −∫R dt, 0], [0, I, 0], [0, −H_t ∫R dt, β I]]`` (the integral by
+   the trapezoid rule over the period; ``β`` the product of the low-pass's ``1 − k`` over the period: the
+   lag follows every change of the tilt error and decays as the low-pass catches up), attitude noise
+   ``σ_g² T + (σ_s φ)²`` (``φ`` the angle turned in the period, ``σ_s`` the gyroscope scale-factor error)
+   entering ``δθ`` and ``s`` alike, bias noise ``σ_b² T``;
 2. at rest, applies the bias pseudo-measurement ``ω_lp − b = δb`` (this is what locks the bias);
 3. applies the gravity update: the accelerometer rotated into the nav frame is low-passed (``acc_lp_tau_s``;
    the filter state turns with each correction) and scaled by 1/g but not normalised, so it stays linear
-   in the linear acceleration, which then averages out: ``m = lowpass(R(q) a) / g ≈ e_z + e_z × δθ``, so
-   ``[m_x, m_y] = H x`` with ``H = [[0,−1,0,0,0,0], [1,0,0,0,0,0]]``. The noise is inflated while the
-   motion intensity (a slow low-pass, ``acc_dev_tau_s``, of ``|‖a‖ − g|``) exceeds
+   in the linear acceleration, which then averages out: ``m = lowpass(R(q) a) / g ≈ e_z +
+   lowpass(e_z × δθ)``, so ``[m_x, m_y] = H_t δθ − s = H x`` with ``H = [H_t, 0, −I]``. The noise is
+   inflated while the motion intensity (a slow low-pass, ``acc_dev_tau_s``, of ``|‖a‖ − g|``) exceeds
    ``acc_dev_deadzone_m_s2``, and with the horizontal velocity swing ``u`` (leaky integral of
    ``R(q) a`` minus the low-pass): the low-pass's error is about ``u / tau``, so its slow part sets a
    white-equivalent variance ``acc_motion_gain · 2 τ_m / T · (u / (tau g))²`` (capped); samples with
@@ -30,10 +38,11 @@ the mean of the rates at both ends of the interval unless ``gyr_midpoint`` is Fa
    (time constant ``acc_gate_tau_s``, floor ``acc_gate_floor_m_s2``) enters neither the low-pass nor the
    velocity swing (counted in :attr:`OrientationFilter.acc_gated`). A tap rings for a few samples of up
    to ~15 g whose sampled sum is no velocity change; motion raises the running RMS and passes;
-4. injects ``x`` into ``q`` and ``b`` and resets ``x`` to zero. The heading component of ``δθ`` is a
-   consider state: no measurement observes it, so it is never injected (its variance only grows);
-   otherwise its correlation with the bias would turn the heading by a jump whenever the bias is
-   learnt (at the onset of rest), and the output orientation must be continuous for its users.
+4. injects ``δθ`` and ``δb`` into ``q`` and ``b`` and resets them to zero (``s`` has no nominal part and
+   keeps its estimate; it is zero and certain whenever the low-pass (re)starts). The heading component
+   of ``δθ`` is a consider state: no measurement observes it, so it is never injected (its variance
+   only grows); otherwise its correlation with the bias would turn the heading by a jump whenever the
+   bias is learnt (at the onset of rest), and the output orientation must be continuous for its users.
 
 Samples flagged INVALID or SATURATED, non-finite, saturated by the configured ranges or not later than the
 previous sample are rejected (counted in :attr:`OrientationFilter.rejected`) and leave the state untouched.
@@ -57,20 +66,27 @@ from kinestream.records import OrientationEstimate, SampleFlag
 log = logging.getLogger(__name__)
 
 _REJECT_FLAGS = int(SampleFlag.INVALID | SampleFlag.SATURATED)
-_H_GRAVITY = np.array([[0.0, -1.0, 0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
-_H_BIAS = np.hstack([np.zeros((3, 3)), np.eye(3)])
+#: horizontal components of e_z × δθ: how a nav-frame attitude error shows in the gravity direction
+_H_TILT = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
+_DIM = 8
+_S = slice(6, 8)  # the low-pass lag state
+_H_GRAVITY = np.hstack([_H_TILT, np.zeros((2, 3)), -np.eye(2)])
+_H_BIAS = np.hstack([np.zeros((3, 3)), np.eye(3), np.zeros((3, 2))])
 _H_REST = np.vstack([_H_GRAVITY, _H_BIAS])
 _NAN_Q = np.full(4, np.nan)
 _NAN_B = np.full(3, np.nan)
 _NAN_P = np.full((6, 6), np.nan)
 _EYE2 = np.eye(2)
 _EYE3 = np.eye(3)
-_EYE6 = np.eye(6)
-_Q_ATT = np.diag([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
-_Q_BIAS = np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
-
-
-_ZERO6 = np.zeros(6)
+_EYE = np.eye(_DIM)
+# attitude noise enters the attitude error and, through it, the lag state the same way
+_Q_ATT = np.zeros((_DIM, _DIM))
+_Q_ATT[0:3, 0:3] = np.eye(3)
+_Q_ATT[_S, 0:3] = _H_TILT
+_Q_ATT[0:3, _S] = _H_TILT.T
+_Q_ATT[_S, _S] = np.eye(2)
+_Q_BIAS = np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0])
+_ZERO = np.zeros(_DIM)
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,13 +97,13 @@ class StepRecord:
         k: index (0-based, counting every sample offered, rejected ones included) of the sample whose
             state the step belongs to.
         t_s: that sample's time, s.
-        F: error-state transition (6, 6) from the previous record to this one; None means identity
+        F: error-state transition (8, 8) from the previous record to this one; None means identity
             (initialisation, gap).
-        P_prior: error covariance after the prediction, before the measurements, (6, 6).
-        P_post: error covariance after the measurements, (6, 6).
-        x: error-state correction injected into the nominal state at this step, (6,): nav-frame
-            rotation vector (rad) and bias (rad/s). The nominal state after the step is the nominal
-            before it corrected by ``x``.
+        P_prior: error covariance after the prediction, before the measurements, (8, 8).
+        P_post: error covariance after the measurements, (8, 8).
+        x: change of the error-state estimate made by the measurements of this step, (8,): nav-frame
+            rotation vector (rad) and bias (rad/s) injected into the nominal state (the nominal after the
+            step is the one before it corrected by ``x[:6]``), and the change of the low-pass lag.
     """
 
     k: int
@@ -174,9 +190,9 @@ class OrientationFilter:
         segment: segment name copied into every :class:`OrientationEstimate` ('' when unknown).
 
     Attributes:
-        kf: the filterpy ``KalmanFilter(dim_x=6, dim_z=2)`` holding the error state ``x`` (6, 1) and its
-            covariance ``P`` (6, 6) of [attitude error (rad, nav frame), bias error (rad/s)], and the last
-            ``F``, ``Q``, ``H``, ``R`` used.
+        kf: the filterpy ``KalmanFilter(dim_x=8, dim_z=2)`` holding the error state ``x`` (8, 1) and its
+            covariance ``P`` (8, 8) of [attitude error (rad, nav frame), bias error (rad/s), low-pass lag
+            (≈ rad)], and the last ``F``, ``Q``, ``H``, ``R`` used.
         history: None (default), or a list to which every covariance step appends a
             :class:`StepRecord` (what the fixed-interval smoother in :func:`kinestream.fusion.batch.run_batch`
             needs); recording does not change any result.
@@ -191,7 +207,7 @@ class OrientationFilter:
     def __init__(self, params: FusionParams | None = None, segment: str = "") -> None:
         self.params = params if params is not None else FusionParams()
         self.segment = segment
-        self.kf = KalmanFilter(dim_x=6, dim_z=2)
+        self.kf = KalmanFilter(dim_x=_DIM, dim_z=2)
         self.kf.H = _H_GRAVITY.copy()
         self.kf.inv = _inv_small
         self.rejected = 0
@@ -211,9 +227,10 @@ class OrientationFilter:
         self._t = math.nan
         self._q = (1.0, 0.0, 0.0, 0.0)
         self._b = (0.0, 0.0, 0.0)
-        self.kf.x = np.zeros((6, 1))
+        self.kf.x = np.zeros((_DIM, 1))
         self.kf.P = np.diag(
             [p.init_att_std_rad**2] * 2 + [p.init_heading_std_rad**2] + [p.init_bias_std_rad_s**2] * 3
+            + [0.0, 0.0]
         )
         self._lp_ready = False
         self._lp = [0.0] * 6  # low-pass gyro (3) and accelerometer (3) of the rest detector
@@ -237,7 +254,9 @@ class OrientationFilter:
         self._q = tuple(q.tolist())
         self._b = tuple(np.asarray(gyr_bias_rad_s, dtype=float).tolist())
         if cov is not None:
-            self.kf.P = np.array(cov, dtype=float)
+            P = np.zeros((_DIM, _DIM))
+            P[0:6, 0:6] = cov
+            self.kf.P = P
         self._t = float(t_s)
         self.initialized = True
         self._R0 = quat_to_matrix(self._q)
@@ -256,7 +275,7 @@ class OrientationFilter:
     @property
     def P(self) -> np.ndarray:
         """Error covariance (6, 6): attitude error (rad, nav frame), bias error (rad/s)."""
-        return self.kf.P
+        return self.kf.P[0:6, 0:6]
 
     # ------------------------------------------------------------------ public update
     def update(self, t_s: float, acc_m_s2, gyr_rad_s, flags: int = 0) -> OrientationEstimate:
@@ -282,7 +301,7 @@ class OrientationFilter:
         if not self.initialized:
             return OrientationEstimate(self.segment, t, _NAN_Q.copy(), _NAN_B.copy(), _NAN_P.copy(), False)
         return OrientationEstimate(
-            self.segment, t, np.array(self._q), np.array(self._b), self.kf.P.copy(), self.at_rest
+            self.segment, t, np.array(self._q), np.array(self._b), self.P.copy(), self.at_rest
         )
 
     # ------------------------------------------------------------------ core (shared with run_batch)
@@ -333,6 +352,7 @@ class OrientationFilter:
                         qw * dy - qx * dz + qy * c + qz * dx,
                         qw * dz + qx * dy - qy * dx + qz * c,
                     )
+                    self._rot += n * dt
                 self._T += dt
             self._t = t
             self._k = k
@@ -404,6 +424,7 @@ class OrientationFilter:
                     # running mean while younger than tau (warm start), first-order low-pass after
                     self._vlp_age += dt
                     k = dt / (min(self._vlp_age, p.acc_lp_tau_s) + 1e-12)
+                    self._beta *= 1.0 - k
                     v[0] += k * (vx - v[0])
                     v[1] += k * (vy - v[1])
                     v[2] += k * (vz - v[2])
@@ -422,13 +443,27 @@ class OrientationFilter:
                     v[:] = [vx, vy, vz]
                     self._vlp_ready = True
                     self._vlp_age = 0.0
+                    self._restart_lag()
         if self._T >= p.update_period_s - 1e-9:  # tolerance: a period of k equal steps closes on step k
             self._covariance_step()
         return True
 
     # ------------------------------------------------------------------ internals
+    def _restart_lag(self) -> None:
+        """A low-pass (re)started from the sample in hand lags the attitude error by nothing: the lag state
+        is zero and certain."""
+        P = self.kf.P.copy()
+        P[_S, :] = 0.0
+        P[:, _S] = 0.0
+        self.kf.P = P
+        x = self.kf.x.copy()
+        x[_S] = 0.0
+        self.kf.x = x
+
     def _clear_period(self) -> None:
         self._T = 0.0
+        self._rot = 0.0  # angle turned in this period, rad
+        self._beta = 1.0  # product of (1 − k) of the low-pass steps of this period
         self._shock_var = 0.0  # attitude variance added by the shocks of this period, rad²
         self._acc = [0.0, 0.0, 0.0, 0.0]  # Σ R a (3, m/s²) and Σ |‖a‖ − g| (m/s²)
         self._n_acc = 0
@@ -451,7 +486,7 @@ class OrientationFilter:
                 x: np.ndarray | None) -> None:
         if self.history is not None:
             self.history.append(StepRecord(self._k, self._t, F, P_prior, P_post,
-                                           _ZERO6 if x is None else x.reshape(6).copy()))
+                                           _ZERO if x is None else x.reshape(_DIM).copy()))
 
     def _gap(self, t: float, k: int, dt: float, ax: float, ay: float, az: float) -> None:
         """An interval too long to integrate: close the running period, inflate the attitude covariance
@@ -462,7 +497,7 @@ class OrientationFilter:
         if self._T > 0.0:
             self._covariance_step()
         var = min((p.gap_rate_std_rad_s * dt) ** 2, math.pi**2)
-        P = P_prior = self.kf.P + np.diag([var, var, var, 0.0, 0.0, 0.0])
+        P = P_prior = self.kf.P + np.diag([var, var, var, 0.0, 0.0, 0.0, 0.0, 0.0])
         n = math.sqrt(ax * ax + ay * ay + az * az)
         if var > p.init_att_std_rad**2 and abs(n - p.gravity_m_s2) < p.acc_reject_m_s2:
             # re-level: smallest nav-frame rotation taking the measured up direction onto e_z
@@ -476,14 +511,18 @@ class OrientationFilter:
             P[0:2, :] = 0.0
             P[:, 0:2] = 0.0
             P[0, 0] = P[1, 1] = p.init_att_std_rad**2
+        # the low-pass restarts from this sample, which carries no lag
+        s_prev = self.kf.x[_S, 0].copy()
         self.kf.P = P
+        self._restart_lag()
         self._t = t
         self._k = k
         if self.history is not None:
-            x = None
+            x = np.zeros(_DIM)
             if P is not P_prior:
-                x = np.array([*_quat_rotvec(corr), 0.0, 0.0, 0.0])
-            self._record(None, P_prior, P, x)
+                x[0:3] = _quat_rotvec(corr)
+            x[_S] = -s_prev
+            self._record(None, P_prior, self.kf.P, x)
         self._rest_time = 0.0
         self._vlp_ready = False
         self._R0 = quat_to_matrix(self._q)
@@ -494,11 +533,17 @@ class OrientationFilter:
         kf = self.kf
         T = self._T
         R1 = quat_to_matrix(self._q)
-        F = _EYE6.copy()
+        F = _EYE.copy()
         F[0:3, 3:6] = (-0.5 * T) * (self._R0 + R1)
+        F[_S, 3:6] = _H_TILT @ F[0:3, 3:6]
+        # the lag s = H δθ − lowpass(H δθ) follows the attitude error and decays with the low-pass (a plain
+        # mean per period lags by nothing once the period is over)
+        F[6, 6] = F[7, 7] = self._beta if p.acc_lp_tau_s > 0.0 else 0.0
         sb = p.bias_walk_rest_rad_s2 if self.at_rest else p.bias_walk_rad_s2
-        kf.predict(F=F, Q=_Q_ATT * (p.gyr_noise_rad_s**2 * T + self._shock_var) + _Q_BIAS * (sb * sb * T))
+        q_att = p.gyr_noise_rad_s**2 * T + self._shock_var + (p.gyr_scale_std * self._rot) ** 2
+        kf.predict(F=F, Q=_Q_ATT * q_att + _Q_BIAS * (sb * sb * T))
         P_prior = kf.P
+        s_prior = kf.x[_S, 0].copy()
         zg = None
         if self._n_acc > 0:
             acc = self._acc
@@ -554,8 +599,10 @@ class OrientationFilter:
             P[2, 2] = P_prior[2, 2]
             kf.P = P
         if self.history is not None:
-            self._record(F, P_prior, kf.P, x)
-        if x.any():
+            x_rec = x.copy()  # what this update changed: the whole error state, the lag's change
+            x_rec[_S, 0] -= s_prior
+            self._record(F, P_prior, kf.P, x_rec)
+        if x[0:6].any():
             dq = quat_from_rotvec(float(x[0, 0]), float(x[1, 0]), float(x[2, 0]))
             q = quat_mul(dq, self._q)
             if self._vlp_ready:  # the low-passed nav-frame accelerations turn with the correction
@@ -567,7 +614,7 @@ class OrientationFilter:
                         v[2] + dw * tz + dx * ty - dy * tx]
             b = self._b
             self._b = (b[0] + float(x[3, 0]), b[1] + float(x[4, 0]), b[2] + float(x[5, 0]))
-            kf.x = np.zeros((6, 1))
+            x[0:6] = 0.0  # the lag is a state of its own, not a correction of the nominal one: it stays
         else:
             q = self._q
         qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])

@@ -25,15 +25,24 @@ class FusionParams:
             and symmetric under time reversal for the smoother). False: the rate of the sample that
             closes the interval (for gyroscopes that report the mean rate since the previous sample).
         gyr_noise_rad_s: gyroscope white-noise density, rad/s/√Hz (angle random walk).
+        gyr_scale_std: one-sigma scale-factor and misalignment error of the gyroscope, dimensionless: each
+            update period adds ``(gyr_scale_std · φ)²`` rad² to the attitude variance, φ the angle turned in
+            it (rad). 0.5 % is a MEMS gyroscope's typical scale-factor tolerance. A fast turn thus widens
+            the attitude uncertainty, and with it the lag the gravity low-pass is known to have (see
+            ``acc_lp_tau_s``), so the filter re-levels sooner after it.
         bias_walk_rad_s2: gyroscope bias random-walk density while moving, rad/s²/√Hz.
         bias_walk_rest_rad_s2: bias random-walk density while at rest, rad/s²/√Hz.
         acc_dir_std: one-sigma noise per update of the horizontal components of the gravity measurement
-            ``lowpass(R(q) a) / g`` while moving (dimensionless, ≈ rad). Larger values make the
-            inclination follow the gyroscope longer.
+            ``lowpass(R(q) a) / g`` while moving (dimensionless, ≈ rad), beyond the low-pass's lag, which the
+            filter models as a state. Larger values make the inclination follow the gyroscope longer.
         acc_dir_std_rest: the same while the sensor is at rest.
         acc_lp_tau_s: time constant of the nav-frame low-pass of ``R(q) a`` that forms the gravity
             measurement, s; its state turns with every attitude correction. Linear accelerations
-            average out over it (velocity stays bounded). 0 uses the plain mean over each update period.
+            average out over it (velocity stays bounded). The low-pass also lags the attitude error: it
+            measures ``lowpass(e_z × δθ)``, not ``e_z × δθ``, and the filter carries the difference (the
+            lag) as a state of its own, fed by the same gyroscope noise as the attitude and decaying with
+            the low-pass, instead of taking the low-pass for the current attitude. 0 uses the plain mean
+            over each update period (no lag state dynamics).
             3 s: a 2 s low-pass lowers the filter's own inclination error on the simulator and most
             BROAD trials, but the body model downstream is worse with it (streaming self-calibration,
             relative RMSE on s01/s02 treadmill: hip rotation 4.7/4.3° at 3 s vs 7.9/8.2° at 2 s,
@@ -45,9 +54,12 @@ class FusionParams:
             correlated over about that time, so one update of length T gets the white-equivalent variance
             ``acc_motion_gain · 2 acc_motion_tau_s / T · |u_slow|² / (acc_lp_tau_s g)²`` (1 = that model
             as it stands). Slow translations then lean on the gyroscope, rotations on the accelerometer.
+            1.5: with the lag state the filter also reads how the low-pass moves, which a slow translation
+            moves too (BROAD slow/fast translation: 1.0 lets three of four trials fall behind VQF).
         acc_motion_tau_s: time constant of the slow part of the velocity swing, s.
         acc_motion_cap: the motion term is at most this many times ``acc_dir_std²`` (bounds the time the
-            inclination follows the gyroscope alone).
+            inclination follows the gyroscope alone); 12.5 · 0.04² = 0.02, the ceiling of 8 · 0.05² before
+            the lag state.
         acc_dev_gain: while moving vigorously the gravity-direction noise grows by
             ``acc_dev_gain · (I − acc_dev_deadzone_m_s2) / g`` (added in quadrature), where the motion
             intensity ``I`` is a low-pass (time constant ``acc_dev_tau_s``) of ``|‖a‖ − g|``. Off (0) by
@@ -100,14 +112,15 @@ class FusionParams:
     update_period_s: float = 0.02
     gyr_midpoint: bool = True
     gyr_noise_rad_s: float = 0.004
+    gyr_scale_std: float = 0.005
     bias_walk_rad_s2: float = 1e-4
     bias_walk_rest_rad_s2: float = 2e-5
-    acc_dir_std: float = 0.05
+    acc_dir_std: float = 0.04
     acc_dir_std_rest: float = 0.02
     acc_lp_tau_s: float = 3.0
-    acc_motion_gain: float = 1.0
+    acc_motion_gain: float = 1.5
     acc_motion_tau_s: float = 1.0
-    acc_motion_cap: float = 8.0
+    acc_motion_cap: float = 12.5
     acc_dev_gain: float = 0.0
     acc_dev_deadzone_m_s2: float = 20.0
     acc_dev_tau_s: float = 2.0

@@ -158,6 +158,12 @@ def test_gap_is_counted_not_integrated_and_inclination_recovers():
     # the heading became uncertain: its variance grew by the gap
     i = len(t1)
     assert est[i].cov[2, 2] > est[i - 1].cov[2, 2] + (0.5 * 0.6) ** 2
+    # the smoother runs across the gap too, also when the gap follows the very first sample (where the
+    # lag of the just-started gravity low-pass is known exactly, so its prior covariance is singular)
+    for start in (0, len(t1) - 1):
+        sm = run_batch(t[start:], acc[start:], gyr[start:], smooth=True)
+        assert sm.gaps == 1 and np.all(np.isfinite(sm.q_wxyz))
+        assert np.all(inclination_deg(sm.q_wxyz, q_true[start:])[t[start:] > t2[0] + 1.0] < 1.0)
 
 
 def test_batch_equals_streaming_exactly():
@@ -401,3 +407,28 @@ def test_a_gated_shock_adds_attitude_uncertainty():
     added = 4 * (FusionParams().acc_gate_gyr_std_rad_s / FS) ** 2  # four gated samples
     assert var(calm, after) < 1.1 * var(calm, before)
     assert var(shaken, after) - var(calm, after) > 0.5 * added, (var(shaken, after), var(calm, after), added)
+
+
+def test_turns_with_a_gyro_scale_error_relevel_as_fast_as_a_full_correction_filter():
+    # 30 s of turns about tilting axes (up to 1.2 rad/s, with pauses), no linear acceleration, the gyro
+    # reading 1 % high: every turn tilts the estimate, the gravity low-pass reveals it only over
+    # acc_lp_tau_s. Fed to the update as if it were the current tilt, the low-pass was followed by the
+    # Kalman gain's own lag (RMSE 1.28°); with the lag as a state the filter re-levels about as fast as
+    # VQF, whose full correction trusts the same 3 s low-pass completely (0.83° vs 0.78°).
+    t = np.arange(int(30.0 * FS)) / FS
+
+    def w(tt):
+        return np.array([1.2 * math.sin(0.9 * tt) * (math.sin(0.23 * tt) > -0.3),
+                         0.8 * math.sin(1.3 * tt + 1.0) * (math.sin(0.17 * tt) > 0.0),
+                         0.5 * math.sin(0.4 * tt)])
+
+    acc, gyr, q_true = synth(t, w, Rotation.identity(), gyr_noise=0.002, acc_noise=0.02, seed=1, substeps=4)
+    gyr = 1.01 * gyr
+    params = FusionParams(gyr_midpoint=False)  # synth reports the mean rate over each interval
+    late = t > 5.0
+    err = rms(inclination_deg(run_batch(t, acc, gyr, params=params).q_wxyz, q_true)[late])
+    assert err < 1.0, err
+    vqf = pytest.importorskip("vqf")
+    q_vqf = vqf.VQF(1.0 / FS).updateBatch(np.ascontiguousarray(gyr), np.ascontiguousarray(acc))["quat6D"]
+    ref = rms(inclination_deg(q_vqf, q_true)[late])
+    assert err < 1.15 * ref, (err, ref)
