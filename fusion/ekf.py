@@ -22,15 +22,19 @@ the mean of the rates at both ends of the interval unless ``gyr_midpoint`` is Fa
    lag follows every change of the tilt error and decays as the low-pass catches up), attitude noise
    ``σ_g² T + (σ_s φ)²`` (``φ`` the angle turned in the period, ``σ_s`` the gyroscope scale-factor error)
    entering ``δθ`` and ``s`` alike, bias noise ``σ_b² T``;
-2. at rest, applies the bias pseudo-measurement ``ω_lp − b = δb`` (this is what locks the bias);
-3. applies the gravity update: the accelerometer rotated into the nav frame is low-passed (``acc_lp_tau_s``;
-   the filter state turns with each correction) and scaled by 1/g but not normalised, so it stays linear
+2. at rest, measures with the period's plain means instead: the mean rate ``ω̄ − b = δb`` (this is what
+   locks the bias) and the mean of ``R(q) a / g``, whose horizontal components are ``H_t δθ``, the
+   current tilt error without the low-pass's lag (nothing accelerates at rest);
+3. while moving, applies the gravity update: the accelerometer rotated into the nav frame is low-passed
+   (``acc_lp_tau_s``; the filter state turns with each correction) and scaled by 1/g but not normalised, so
+   it stays linear
    in the linear acceleration, which then averages out: ``m = lowpass(R(q) a) / g ≈ e_z +
    lowpass(e_z × δθ)``, so ``[m_x, m_y] = H_t δθ − s = H x`` with ``H = [H_t, 0, −I]``. The noise is
    inflated while the motion intensity (a slow low-pass, ``acc_dev_tau_s``, of ``|‖a‖ − g|``) exceeds
    ``acc_dev_deadzone_m_s2``, and with the horizontal velocity swing ``u`` (leaky integral of
    ``R(q) a`` minus the low-pass): the low-pass's error is about ``u / tau``, so its slow part sets a
-   white-equivalent variance ``acc_motion_gain · 2 τ_m / T · (u / (tau g))²`` (capped); samples with
+   white-equivalent variance ``acc_motion_gain · 2 τ_m / T · (u / (tau g))²`` (capped; less what the
+   uncertainty of the bias about the horizontal nav axes, the part that tilts, explains); samples with
    ``|‖a‖ − g|`` above ``acc_reject_m_s2`` are left out (off by
    default). Weights that follow each sample's deviation would bias the average of an oscillating
    acceleration, hence the slow intensity. Shocks are gated out instead: a sample whose linear
@@ -53,6 +57,7 @@ inclination re-initialises it from the accelerometer (heading kept).
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 from dataclasses import dataclass
@@ -72,7 +77,9 @@ _DIM = 8
 _S = slice(6, 8)  # the low-pass lag state
 _H_GRAVITY = np.hstack([_H_TILT, np.zeros((2, 3)), -np.eye(2)])
 _H_BIAS = np.hstack([np.zeros((3, 3)), np.eye(3), np.zeros((3, 2))])
-_H_REST = np.vstack([_H_GRAVITY, _H_BIAS])
+#: at rest: the period's plain mean of R(q) a measures the current tilt (no lag), the period's mean rate
+#: the bias
+_H_REST = np.vstack([np.hstack([_H_TILT, np.zeros((2, 5))]), _H_BIAS])
 _NAN_Q = np.full(4, np.nan)
 _NAN_B = np.full(3, np.nan)
 _NAN_P = np.full((6, 6), np.nan)
@@ -235,6 +242,8 @@ class OrientationFilter:
         self._lp_ready = False
         self._lp = [0.0] * 6  # low-pass gyro (3) and accelerometer (3) of the rest detector
         self._rest_time = 0.0
+        # mean rates (rad/s) of the periods at rest not yet old enough to measure the bias, with their times
+        self._rest_rates: collections.deque[tuple[float, tuple[float, float, float]]] = collections.deque()
         self._gate_s2 = None  # running mean of ‖R(q) a − g e_z‖² for the shock gate, m²/s⁴
         self._intensity = 0.0  # low-pass mean |‖a‖ − g|, m/s²
         self._vlp = [0.0, 0.0, 0.0]  # low-pass of R(q) a in the nav frame, m/s²
@@ -358,6 +367,11 @@ class OrientationFilter:
             self._k = k
         if p.gyr_midpoint:
             self._gprev = (gx, gy, gz)
+        gs = self._gyr_sum
+        gs[0] += gx
+        gs[1] += gy
+        gs[2] += gz
+        self._n_gyr += 1
 
         # rest detector: deviations from first-order low-pass filters, held for rest_min_s
         lp = self._lp
@@ -467,6 +481,8 @@ class OrientationFilter:
         self._shock_var = 0.0  # attitude variance added by the shocks of this period, rad²
         self._acc = [0.0, 0.0, 0.0, 0.0]  # Σ R a (3, m/s²) and Σ |‖a‖ − g| (m/s²)
         self._n_acc = 0
+        self._gyr_sum = [0.0, 0.0, 0.0]  # Σ ω of the accepted samples of this period, rad/s
+        self._n_gyr = 0
 
     def _initialize(self, t: float, ax: float, ay: float, az: float) -> None:
         n = math.sqrt(ax * ax + ay * ay + az * az)
@@ -539,52 +555,72 @@ class OrientationFilter:
         # the lag s = H δθ − lowpass(H δθ) follows the attitude error and decays with the low-pass (a plain
         # mean per period lags by nothing once the period is over)
         F[6, 6] = F[7, 7] = self._beta if p.acc_lp_tau_s > 0.0 else 0.0
-        sb = p.bias_walk_rest_rad_s2 if self.at_rest else p.bias_walk_rad_s2
+        sb = p.bias_walk_rad_s2
         q_att = p.gyr_noise_rad_s**2 * T + self._shock_var + (p.gyr_scale_std * self._rot) ** 2
         kf.predict(F=F, Q=_Q_ATT * q_att + _Q_BIAS * (sb * sb * T))
         P_prior = kf.P
         s_prior = kf.x[_S, 0].copy()
+        rest = self.at_rest and self._n_gyr > 0
         zg = None
         if self._n_acc > 0:
             acc = self._acc
             inv_n = 1.0 / self._n_acc
             g = p.gravity_m_s2
-            if p.acc_lp_tau_s > 0.0:
-                zg = (self._vlp[0] / g, self._vlp[1] / g)
-            else:
-                zg = (acc[0] * inv_n / g, acc[1] * inv_n / g)
             # motion intensity: slow low-pass of the mean |‖a‖ − g|, so the weights do not follow the
             # phase of an oscillating acceleration (which would bias the average)
             k = T / (p.acc_dev_tau_s + T)
             self._intensity += k * (acc[3] * inv_n - self._intensity)
+            if rest or p.acc_lp_tau_s <= 0.0:
+                zg = (acc[0] * inv_n / g, acc[1] * inv_n / g)
+            else:
+                zg = (self._vlp[0] / g, self._vlp[1] / g)
+        if rest:
+            # at rest the period's plain means need no low-pass: the mean of R(q) a measures the current
+            # tilt, without the low-pass's lag, and the mean rate the bias, ω̄ − b = δb. Consecutive
+            # period means are independent measurements; the rest detector's low-pass (0.5 s) is not,
+            # and taken once per period it counted the same samples some 25 times over. The detector
+            # sees a slow onset of motion only about rest_tau_s late, so a period's mean rate measures the
+            # bias once the rest has lasted rest_tau_s beyond it (the rates of a turn that had begun
+            # would otherwise be learnt as bias, and in motion the bias is learnt back slowly).
+            inv = 1.0 / self._n_gyr
+            gs = self._gyr_sum
+            rates = self._rest_rates
+            rates.append((self._t, (gs[0] * inv, gs[1] * inv, gs[2] * inv)))
+            zb = None
+            if self._t - rates[0][0] >= p.rest_tau_s - 1e-9:
+                w, b = rates.popleft()[1], self._b
+                zb = [w[0] - b[0], w[1] - b[1], w[2] - b[2]]
+            rb = p.rest_bias_std_rad_s**2
+            ra = p.acc_dir_std_rest**2
+            if zg is not None and zb is not None:
+                z = np.array([[zg[0]], [zg[1]], [zb[0]], [zb[1]], [zb[2]]])
+                kf.update(z, R=np.diag([ra, ra, rb, rb, rb]), H=_H_REST)
+            elif zb is not None:
+                kf.update(np.array(zb).reshape(3, 1), R=_EYE3 * rb, H=_H_BIAS)
+            elif zg is not None:
+                kf.update(np.array([[zg[0]], [zg[1]]]), R=_EYE2 * ra, H=_H_REST[0:2])
+        else:
+            self._rest_rates.clear()
+        if not rest and zg is not None:
+            sd = p.acc_dir_std
             dev = self._intensity - p.acc_dev_deadzone_m_s2
-            sd = p.acc_dir_std_rest if self.at_rest else p.acc_dir_std
             var = sd * sd + (p.acc_dev_gain * dev / g) ** 2 if dev > 0.0 else sd * sd
             if p.acc_motion_gain > 0.0 and p.acc_lp_tau_s > 0.0:
                 # the low-pass's error is about u / tau (rad once divided by g), correlated over
                 # acc_motion_tau_s: its white-equivalent variance per update of length T is 2 tau_m / T
                 # times its variance. A drifting attitude also feeds u (≈ tau² g · rate error): what the
                 # bias uncertainty can explain is discounted, or an unknown bias would keep the noise up
-                # and so stay unlearned; the cap bounds how far the gyroscope alone is trusted.
-                Pk = kf.P
+                # and so stay unlearned; only the bias about the horizontal nav axes tilts the attitude
+                # (about the vertical it turns the heading and feeds no u). The cap bounds how far the
+                # gyroscope alone is trusted.
+                Rb = R1 @ kf.P[3:6, 3:6] @ R1.T
                 tg = p.acc_lp_tau_s * g
-                u2 = self._u2 - (p.acc_lp_tau_s * tg) ** 2 * (Pk[3, 3] + Pk[4, 4] + Pk[5, 5])
+                u2 = self._u2 - (p.acc_lp_tau_s * tg) ** 2 * (Rb[0, 0] + Rb[1, 1])
                 if u2 > 0.0:
                     var += min(p.acc_motion_gain * 2.0 * p.acc_motion_tau_s / T * u2 / (tg * tg),
                                p.acc_motion_cap * sd * sd)
             if p.acc_lp_tau_s > 0.0 and self._vlp_age < p.acc_lp_tau_s:
                 var *= p.acc_lp_tau_s / max(self._vlp_age, T)  # a young low-pass has averaged less
-        if self.at_rest:
-            # bias pseudo-measurement ω_lp − b = δb, stacked with the gravity update when there is one
-            lp, b = self._lp, self._b
-            rb = p.rest_bias_std_rad_s**2
-            zb = [lp[0] - b[0], lp[1] - b[1], lp[2] - b[2]]
-            if zg is not None:
-                z = np.array([[zg[0]], [zg[1]], [zb[0]], [zb[1]], [zb[2]]])
-                kf.update(z, R=np.diag([var, var, rb, rb, rb]), H=_H_REST)
-            else:
-                kf.update(np.array(zb).reshape(3, 1), R=_EYE3 * rb, H=_H_BIAS)
-        elif zg is not None:
             kf.R = _EYE2 * var
             kf.update(np.array([[zg[0]], [zg[1]]]))
         x = kf.x

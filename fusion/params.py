@@ -30,12 +30,15 @@ class FusionParams:
             it (rad). 0.5 % is a MEMS gyroscope's typical scale-factor tolerance. A fast turn thus widens
             the attitude uncertainty, and with it the lag the gravity low-pass is known to have (see
             ``acc_lp_tau_s``), so the filter re-levels sooner after it.
-        bias_walk_rad_s2: gyroscope bias random-walk density while moving, rad/s²/√Hz.
-        bias_walk_rest_rad_s2: bias random-walk density while at rest, rad/s²/√Hz.
+        bias_walk_rad_s2: gyroscope bias random-walk density, rad/s²/√Hz, the same at rest and in motion (the
+            bias does not know whether the sensor moves; a smaller density at rest made sense only while the
+            rest measurement was the detector's low-pass, taken once per period, which overstated itself).
         acc_dir_std: one-sigma noise per update of the horizontal components of the gravity measurement
             ``lowpass(R(q) a) / g`` while moving (dimensionless, ≈ rad), beyond the low-pass's lag, which the
             filter models as a state. Larger values make the inclination follow the gyroscope longer.
-        acc_dir_std_rest: the same while the sensor is at rest.
+        acc_dir_std_rest: one-sigma noise per update of the horizontal components of the gravity
+            measurement at rest, where it is the period's plain mean of ``R(q) a / g`` (at rest there is no
+            linear acceleration to average out, so the current tilt is measured without the low-pass's lag).
         acc_lp_tau_s: time constant of the nav-frame low-pass of ``R(q) a`` that forms the gravity
             measurement, s; its state turns with every attitude correction. Linear accelerations
             average out over it (velocity stays bounded). The low-pass also lags the attitude error: it
@@ -94,8 +97,8 @@ class FusionParams:
         rest_acc_dev_m_s2: rest needs ``‖a − a_lp‖`` below this, m/s².
         rest_gyr_max_rad_s: rest needs ``‖ω_lp‖`` below this (bounds the bias the detector may see), rad/s.
         rest_min_s: the conditions must hold this long before the sensor is declared at rest, s.
-        rest_bias_std_rad_s: one-sigma noise of the bias pseudo-measurement ``b = ω_lp`` at rest, per
-            update, rad/s.
+        rest_bias_std_rad_s: one-sigma noise of the bias measurement at rest, ``b = ω̄`` with ``ω̄`` the mean
+            rate of one update period, rad/s.
         init_att_std_rad: initial one-sigma inclination error after initialising from the
             accelerometer, rad.
         init_heading_std_rad: initial one-sigma heading error (gauge: heading starts at 0), rad.
@@ -114,7 +117,6 @@ class FusionParams:
     gyr_noise_rad_s: float = 0.004
     gyr_scale_std: float = 0.005
     bias_walk_rad_s2: float = 1e-4
-    bias_walk_rest_rad_s2: float = 2e-5
     acc_dir_std: float = 0.04
     acc_dir_std_rest: float = 0.02
     acc_lp_tau_s: float = 3.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -251,7 +252,7 @@ def test_forward_heading_does_not_jump_when_rest_reveals_the_bias():
 def test_oscillating_linear_acceleration_does_not_bias_inclination():
     # fixed orientation, 10 m/s² oscillation along a tilted line: horizontal and vertical parts are
     # correlated, which biases a gravity measurement that normalises each reading (by ~12° here)
-    t = np.arange(int(40.0 * FS)) / FS
+    t = np.arange(int(60.0 * FS)) / FS
     d = np.array([1.0, 0.0, 1.0]) / math.sqrt(2.0)
     R0 = Rotation.from_euler("xy", [10.0, -20.0], degrees=True)
     acc, gyr, q_true = synth(t, lambda _t: np.zeros(3), R0, bias=np.radians([0.3, -0.2, 0.1]),
@@ -260,9 +261,12 @@ def test_oscillating_linear_acceleration_does_not_bias_inclination():
     r = run_batch(t, acc, gyr)
     err = inclination_deg(r.q_wxyz, q_true)
     assert not r.at_rest.any()
-    # the start-up transient (bias unknown, no rest) stays bounded and dies out: no lasting bias
+    # the start-up transient (bias unknown, no rest) stays bounded and dies out: no lasting bias. The
+    # velocity swing of the oscillation weighs the gravity measurement down, so it takes ~40 s (0.34° max
+    # over 40-45 s, 0.22° over the last 10 s)
     assert err.max() < 12.0
-    assert err[t > 30.0].max() < 0.5, err[t > 30.0].max()
+    assert err[t > 40.0].max() < 0.5, err[t > 40.0].max()
+    assert err[t > 50.0].max() < 0.3, err[t > 50.0].max()
 
 
 def _walk_like_case(seed: int = 4):
@@ -352,6 +356,17 @@ def test_motion_noise_follows_the_velocity_swing_of_slow_translations_and_spares
     assert e_on < 1.05 * e_off and e_on < 0.3, (e_on, e_off)
 
 
+def test_a_slow_onset_of_motion_is_not_learnt_as_bias():
+    # 3 s at rest, then a wobble ramping up over 1 s: the rest detector still sees rest for ~0.5 s of the
+    # onset (rates below its thresholds); those periods' mean rates are a turn, not the bias. Measured
+    # at once they pulled the bias by 0.12°/s, which the filter then kept through the motion
+    t, acc, gyr, _ = _slow_sway(None)
+    r = run_batch(t, acc, gyr)
+    assert r.at_rest[(t > 3.0) & (t < 3.4)].all()  # the onset the detector takes for rest
+    err = np.abs(np.degrees(r.gyr_bias_rad_s) - [0.2, -0.3, 0.1])
+    assert err[t > 3.5].max() < 0.03, err[t > 3.5].max(axis=0)
+
+
 def _tapped(seed: int = 5):
     """12 s at rest, tilted; at 3, 5, 7 and 9 s a tap: four ringing samples of up to 150 m/s² (like the
     BROAD tapping trials) along a horizontal direction, whose sampled sum (0.35 m/s per tap) is a
@@ -368,17 +383,24 @@ def _tapped(seed: int = 5):
     return t, acc, gyr, q_true, len(taps) * len(ring)
 
 
-def test_shock_gate_keeps_taps_from_tilting_a_resting_sensor():
+def test_shock_gate_keeps_taps_from_tilting_the_gravity_low_pass():
+    # with rest detection off the gravity measurement is the nav-frame low-pass, as in motion
     t, acc, gyr, q_true, n_tap = _tapped()
-    gated = run_batch(t, acc, gyr)
-    ungated = run_batch(t, acc, gyr, params=FusionParams(acc_gate_sigma=0.0))
+    moving = FusionParams(rest_min_s=math.inf)
+    gated = run_batch(t, acc, gyr, params=moving)
+    ungated = run_batch(t, acc, gyr, params=dataclasses.replace(moving, acc_gate_sigma=0.0))
     e_gated = inclination_deg(gated.q_wxyz, q_true)[t > 2.0]
     e_ungated = inclination_deg(ungated.q_wxyz, q_true)[t > 2.0]
-    assert e_ungated.max() > 0.6, e_ungated.max()  # what the taps do to the nav-frame average
-    assert e_gated.max() < 0.15, e_gated.max()  # sensor noise alone: ~0.08°
+    assert e_ungated.max() > 0.6, e_ungated.max()  # what the taps do to the nav-frame average (1.7°)
+    assert e_gated.max() < 0.3, e_gated.max()  # noise and the bias learnt without rest: ~0.2°
     # every ringing sample is gated, and hardly anything else
     assert n_tap <= gated.acc_gated <= n_tap + 4, gated.acc_gated
     assert ungated.acc_gated == 0
+    # at rest the tilt is measured by each period's plain mean: a tap spoils one period, gated or not
+    rest = run_batch(t, acc, gyr)
+    rest_ungated = run_batch(t, acc, gyr, params=FusionParams(acc_gate_sigma=0.0))
+    assert inclination_deg(rest.q_wxyz, q_true)[t > 2.0].max() < 0.1
+    assert inclination_deg(rest_ungated.q_wxyz, q_true)[t > 2.0].max() < 0.2
 
 
 def test_shock_gate_passes_sustained_and_oscillating_accelerations():
