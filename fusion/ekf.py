@@ -23,8 +23,10 @@ the mean of the rates at both ends of the interval unless ``gyr_midpoint`` is Fa
    ``σ_g² T + (σ_s φ)²`` (``φ`` the angle turned in the period, ``σ_s`` the gyroscope scale-factor error)
    entering ``δθ`` and ``s`` alike, bias noise ``σ_b² T``;
 2. at rest, measures with the period's plain means instead: the mean rate ``ω̄ − b = δb`` (this is what
-   locks the bias) and the mean of ``R(q) a / g``, whose horizontal components are ``H_t δθ``, the
-   current tilt error without the low-pass's lag (nothing accelerates at rest);
+   locks the bias; a period's mean rate is used once the rest has lasted ``rest_tau_s`` beyond it, since
+   the detector takes the slow onset of a turn for rest that long) and the mean of ``R(q) a / g``, whose
+   horizontal components are ``H_t δθ``, the current tilt error without the low-pass's lag (nothing
+   accelerates at rest);
 3. while moving, applies the gravity update: the accelerometer rotated into the nav frame is low-passed
    (``acc_lp_tau_s``; the filter state turns with each correction) and scaled by 1/g but not normalised, so
    it stays linear

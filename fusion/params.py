@@ -98,7 +98,8 @@ class FusionParams:
         rest_gyr_max_rad_s: rest needs ``‖ω_lp‖`` below this (bounds the bias the detector may see), rad/s.
         rest_min_s: the conditions must hold this long before the sensor is declared at rest, s.
         rest_bias_std_rad_s: one-sigma noise of the bias measurement at rest, ``b = ω̄`` with ``ω̄`` the mean
-            rate of one update period, rad/s.
+            rate of one update period, rad/s; a period's mean enters once the rest has lasted ``rest_tau_s``
+            beyond it (the detector's low-pass sees the slow onset of a turn about that late).
         init_att_std_rad: initial one-sigma inclination error after initialising from the
             accelerometer, rad.
         init_heading_std_rad: initial one-sigma heading error (gauge: heading starts at 0), rad.
