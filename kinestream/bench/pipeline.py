@@ -143,7 +143,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--solve-csv", type=Path, default=None, help="'kinestream solve' output to compare with")
     ap.add_argument("--sections", nargs="+", default=["rtf", "latency", "accuracy"],
                     choices=["rtf", "latency", "home", "accuracy"])
-    ap.add_argument("--latency-s", type=float, default=30.0, help="data seconds replayed at speed 1.0")
+    ap.add_argument("--latency-s", type=float, default=120.0,
+                    help="data seconds replayed at speed 1.0 (self-calibrating, live angles start after "
+                         "the 30 s warm-up, its refinement and the catch-up: ~80 s)")
     ap.add_argument("--home-min", type=float, default=30.0, help="simulated home recording length, min")
     ap.add_argument("--selfcal-s", type=float, default=30.0)
     ap.add_argument("--lag-s", type=float, default=4.0)
