@@ -1359,7 +1359,7 @@ class StreamingEstimator:
             for _ in range(self.opts.extra_iterations):
                 self._smoother.update()
             self.updates += 1
-        except RuntimeError as exc:
+        except (RuntimeError, ValueError) as exc:
             self.failures += 1
             text = " ".join(str(exc).split())
             log.warning("smoother update failed at %.2f s (%s); re-anchoring", step.t_s,
