@@ -675,6 +675,14 @@ class StreamingEstimator:
         self._warmup_job = None
         return self._start(job.warm, job.data, job.future.result())
 
+    def _carried_axes(self) -> dict[str, np.ndarray] | None:
+        """Axes of the known statics that the warm-up keeps: as in the offline solve, hip axes come
+        from the data (the axis a multi-DOF calibration task finds is not the gait flexion axis);
+        knee and ankle axes carry over from the calibration. None without known statics."""
+        if self.known is None:
+            return None
+        return {n: a for n, a in self.known.axes.items() if not n.startswith("hip")}
+
     def _identify_warmup(self, data: _WarmupData) -> tuple[init.BodyInit, init.BodyInit, float]:
         """Heading alignment and (self-calibration) identification of the warm-up buffer, then the
         batch LM refinement (``warmup_refine``) when every IMU streamed and the knees fit the model.
@@ -684,8 +692,7 @@ class StreamingEstimator:
 
         c0 = time.thread_time()
         known = self.known
-        axes_known = None if known is None else {n: a for n, a in known.axes.items()
-                                                 if not n.startswith("hip")}
+        axes_known = self._carried_axes()
         bi = init.initialise(data.t, data.acc, data.gyr_c, data.Rf, data.rate, None if known is None
                              else known.vectors, axes_known, absent=data.absent)
         unfit = [k for k in ("knee_r", "knee_l") if k in bi.joints
@@ -746,10 +753,7 @@ class StreamingEstimator:
         self._live_every = max(1, int(round(rate / self.opts.live_rate_hz)))
         self.warmup_data_s = float(t[-1] - t[0])
         known = self.known
-        # as in the offline solve: hip axes come from the data (the axis a multi-DOF calibration task
-        # finds is not the gait flexion axis); knee and ankle axes carry over from the calibration
-        axes_known = None if known is None else {n: a for n, a in known.axes.items()
-                                                 if not n.startswith("hip")}
+        axes_known = self._carried_axes()
         self._set_unpublished(absent)
         self._check_model_fit(bi)
         hip_ratios = [j.axis_ratio for k, j in bi.joints.items() if k.startswith("hip_")]
