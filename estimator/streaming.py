@@ -139,10 +139,12 @@ class StreamingOptions:
             machine's speed; live, the thread has that long: 5 s buffer 1.4-6.6 s of CPU, 30 s buffer
             37-48 s on a 2-core machine shared with two other heavy jobs, less on a quiet one). The
             steps that arrived meanwhile are caught up.
-        catchup_steps: after the warm-up, grid steps processed per incoming step until the buffered
-            ones are caught up, when they arrived in real time (bounded work per step: a watchdog or
-            the serial queues never see one long stall); a replay faster than real time catches up
-            at once.
+        realtime: the steps arrive in real time (live ports, a paced replay): after the warm-up the
+            buffered steps are then caught up ``catchup_steps`` per incoming step (bounded work per
+            step: a watchdog or the serial queues never see one long stall); otherwise (a replay as
+            fast as possible, offline use) at once. A property of the run, not of the machine, so
+            replays give the same records however loaded the machine is.
+        catchup_steps: grid steps processed per incoming step while catching up in real time.
         hip_drift: run the streaming hip I/E drift mechanism (:class:`HipRotationAnchor` + soft factor).
         hip_drift_window_s / hip_drift_threshold_deg_s: window (s) and slope threshold (deg/s, the
             offline solve's value) of the residual-drift monitor reported in health.
@@ -183,6 +185,7 @@ class StreamingOptions:
     max_warmup_s: float = 120.0
     warmup_refine: bool = True
     warmup_refine_wait: float = 1.0
+    realtime: bool = False
     catchup_steps: int = 4
     converge_s: float = 120.0
     hip_drift: bool = True
@@ -725,8 +728,8 @@ class StreamingEstimator:
         stream covers them)."""
         out: list[JointAngles] = []
         b = self._backlog
-        if b and not b[-1].arrival_s - b[0].arrival_s >= 0.5 * (b[-1].t_s - b[0].t_s):
-            n = len(b)  # a replay faster than real time (or no arrival times): no live deadline to keep
+        if not self.opts.realtime:
+            n = len(b)  # no live deadline to keep
         for _ in range(min(n, len(b))):
             got = self._stream(b.popleft())
             out += got if not self._backlog else [a for a in got if a.stage != "live"]

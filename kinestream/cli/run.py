@@ -142,7 +142,7 @@ def run_command(
     store = StateStore(state_dir) if state_dir is not None else None
     try:
         opts = streaming_options(cfg, lag_s, selfcal_s=selfcal_s, init_s=init_s, hip_drift=hip_drift,
-                                 warmup_refine=warmup_refine)
+                                 warmup_refine=warmup_refine, realtime=cfg is not None or sp is not None)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--lag-s") from None
     statics, foot, cal_state = None, None, CalibrationState.CALIBRATED
