@@ -447,6 +447,18 @@ class HipRotationAnchor:
 #: test as badly as a left thigh paired with a right shank.
 KNEE_HINGE_MAX_RATIO = 0.4
 
+
+def _knee_fits(j: init.JointInit | None) -> bool:
+    """Whether a knee moved like a hinge over the warm-up (:data:`KNEE_HINGE_MAX_RATIO`); a knee
+    without a finite ratio (not identified) counts as fitting."""
+    return j is None or not j.axis_ratio > KNEE_HINGE_MAX_RATIO
+
+
+def _foot_frames(R: dict[str, np.ndarray], M: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Both feet's anatomical frames from warm-up orientations R and the shank frames in M."""
+    return {f"foot_{s}": frames.foot_frame(R[f"shank_{s}"], M[f"shank_{s}"], R[f"foot_{s}"])
+            for s in ("r", "l")}
+
 #: The shared hip flexion axis of the pelvis IMU (the principal direction of both hips' relative
 #: rates) defines the pelvis right axis of a self-calibration only if at least one hip's relative
 #: rate over the warm-up has a dominant axis: second/first singular value at most this. Simulated
@@ -678,6 +690,10 @@ class StreamingEstimator:
         self._warmup_job = None
         return self._start(job.warm, job.data, job.future.result())
 
+    def _steps_per_keyframe(self, rate_hz: float) -> int:
+        """Grid steps per keyframe at the grid rate ``rate_hz`` (200 Hz, 5 keyframes/s: 40)."""
+        return max(1, int(round(rate_hz / self.opts.keyframe_rate_hz)))
+
     def _carried_axes(self) -> dict[str, np.ndarray] | None:
         """Axes of the known statics that the warm-up keeps: as in the offline solve, hip axes come
         from the data (the axis a multi-DOF calibration task finds is not the gait flexion axis);
@@ -698,12 +714,11 @@ class StreamingEstimator:
         axes_known = self._carried_axes()
         bi = init.initialise(data.t, data.acc, data.gyr_c, data.Rf, data.rate, None if known is None
                              else known.vectors, axes_known, absent=data.absent)
-        unfit = [k for k in ("knee_r", "knee_l") if k in bi.joints
-                 and bi.joints[k].axis_ratio > KNEE_HINGE_MAX_RATIO]
+        unfit = [k for k in ("knee_r", "knee_l") if not _knee_fits(bi.joints.get(k))]
         if not self.opts.warmup_refine or data.absent or unfit:
             return bi, bi, time.thread_time() - c0
-        spk = max(1, int(round(data.rate / self.opts.keyframe_rate_hz)))
-        opts = SolveOptions(model=replace(self.opts.model, samples_per_keyframe=spk))
+        opts = SolveOptions(model=replace(self.opts.model,
+                                          samples_per_keyframe=self._steps_per_keyframe(data.rate)))
         priors = None if known is None else priors_from_statics(known, opts.model)
         window = WindowData(data.t, data.acc, data.gyr, data.bias)
         try:
@@ -752,7 +767,7 @@ class StreamingEstimator:
                                                  data.absent, data.rate)
         self._absent_at_start = absent
         self.rate_hz = rate
-        self._spk = max(1, int(round(rate / self.opts.keyframe_rate_hz)))
+        self._spk = self._steps_per_keyframe(rate)
         self._live_every = max(1, int(round(rate / self.opts.live_rate_hz)))
         self.warmup_data_s = float(t[-1] - t[0])
         known = self.known
@@ -789,8 +804,7 @@ class StreamingEstimator:
                                     None if known is None else nz.bias_acc_sigma_calibrated)
         M = frames.static_frames(self._statics.vectors, self._statics.axes, pelvis_up)
         if self._foot_M is None:
-            self._foot_M = {f"foot_{s}": frames.foot_frame(bi.R[f"shank_{s}"], M[f"shank_{s}"],
-                                                            bi.R[f"foot_{s}"]) for s in ("r", "l")}
+            self._foot_M = _foot_frames(bi.R, M)
         # heading offsets of the fused orientations at the first warm-up step: initial corrections
         D0 = np.stack([bi.R[seg][0] @ Rf[seg][0].T for seg in SEGMENTS])
         self._D_live = np.stack([bi.R[seg][-1] @ Rf[seg][-1].T for seg in SEGMENTS])
@@ -822,9 +836,8 @@ class StreamingEstimator:
             # the self-calibration's algebraic identification is the reference of later mounting
             # checks (same method, same biases; the batch refinement would differ from them by its
             # own method's bias)
-            M_alg = frames.static_frames(algebraic.vectors, algebraic.axes, pelvis_up)
-            foot_alg = {f"foot_{s}": frames.foot_frame(algebraic.R[f"shank_{s}"], M_alg[f"shank_{s}"],
-                                                       algebraic.R[f"foot_{s}"]) for s in ("r", "l")}
+            foot_alg = _foot_frames(algebraic.R, frames.static_frames(algebraic.vectors, algebraic.axes,
+                                                                      pelvis_up))
             self._ref_ident = recal.Identified(
                 {n: np.asarray(v, float) for n, v in algebraic.vectors.items()},
                 {n: np.asarray(v, float) for n, v in algebraic.axes.items()}, np.asarray(pelvis_up, float),
@@ -886,7 +899,7 @@ class StreamingEstimator:
             if j is None or not math.isfinite(j.axis_ratio):
                 continue
             self.model_fit["knee_hinge_ratio"][f"knee_{side}"] = round(float(j.axis_ratio), 3)
-            if j.axis_ratio <= KNEE_HINGE_MAX_RATIO:
+            if _knee_fits(j):
                 continue
             log.warning("knee_%s did not move like a hinge during the warm-up (relative rate ratio %.2f, "
                         "a hinge gives below %.2f): check that thigh_%s and shank_%s are the IMUs on that "
