@@ -269,6 +269,25 @@ _PARENT = {f"{seg}_{s}": (par, (f"{j}@{par}" if par == "pelvis" else f"{j}_{s}@{
            for s in ("r", "l")
            for seg, par, j in (("thigh", "pelvis", "hip"), ("shank", f"thigh_{s}", "knee"),
                                ("foot", f"shank_{s}", "ankle"))}
+
+
+def _jointed(present: frozenset[str]) -> frozenset[str]:
+    """The segments of ``present`` that share a joint with another segment of ``present``.
+
+    Only they get an angular-velocity variable at a keyframe: it serves the hinge factors. An
+    isolated segment's (a pelvis whose legs have no variables, a foot without its shank) would be
+    tied by its angular-velocity factor to the static gyro bias alone, adding no information; and
+    iSAM2 can merge such a variable into the clique of the bias, which is never marginalised, so the
+    fixed-lag smoother then fails to marginalise it ("remove variables ... not unused"; the
+    pelvis-only smoother of the qmt full-body recording: 10 re-anchors in 100 s with a 4 s lag).
+    """
+    out: set[str] = set()
+    for seg in present - {"pelvis"}:
+        if _PARENT[seg][0] in present:
+            out |= {seg, _PARENT[seg][0]}
+    return frozenset(out)
+
+
 #: Fraction of the warm-up a segment may miss and still be identified (its gaps are bridged).
 _WARMUP_MISSING_MAX = 0.1
 
@@ -1322,16 +1341,21 @@ class StreamingEstimator:
         else:
             shift = np.zeros(3)
             v_prev = np.zeros((_NSEG, 3))
+        jointed = _jointed(present)
         for i, seg in enumerate(SEGMENTS):
             if seg not in present:
                 continue
             values.insert(K.pose(seg, k), gtsam.Pose3(gtsam.Rot3(R0[i]), pos[seg][0] + shift))
             values.insert(K.vel(seg, k), np.asarray(v_prev[i] if seg not in entering else v_prev[0], float))
-            values.insert(K.angvel(seg, k), step.gyr[i] - self._bias[i])
-            for key in (K.pose(seg, k), K.vel(seg, k), K.angvel(seg, k)):
+            keys = [K.pose(seg, k), K.vel(seg, k)]
+            if seg in jointed:
+                values.insert(K.angvel(seg, k), step.gyr[i] - self._bias[i])
+                keys.append(K.angvel(seg, k))
+            for key in keys:
                 ts.insert((key, kf.stamp))
-        add_keyframe_factors(graph, k, {s: step.gyr[i] for i, s in enumerate(SEGMENTS) if s in present},
-                             self.opts.model)
+        if jointed:  # joint-centre, hinge and angular-velocity factors (see _jointed)
+            add_keyframe_factors(graph, k, {s: step.gyr[i] for i, s in enumerate(SEGMENTS) if s in jointed},
+                                 self.opts.model)
         # a segment whose parent has no data floats (only its relative angles matter): weak priors on
         # its velocity, heading and position keep its gauge conditioned, as the pelvis' is
         floating = [seg for seg in present - {"pelvis"} if _PARENT[seg][0] not in present]

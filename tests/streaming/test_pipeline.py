@@ -94,6 +94,21 @@ def test_live_and_refined_stages_quality_and_state(replay_run):
     assert doc is not None and doc["state"] == "provisional" and len(doc["vectors_m"]) == 12
 
 
+def _flapping(folder, segments):
+    """The recording in ``folder`` with each of ``segments`` flapping on a loose strap: its rate gets
+    an independent 3-axis component, about 2 rad/s RMS, band-limited to ~3 Hz."""
+    from kinestream.sources import load_recording
+
+    rec = load_recording(folder / "recording.kcap")
+    rng = np.random.default_rng(5)
+    for seg in segments:
+        d = rec.segments[seg]
+        k = np.exp(-np.arange(0, 0.5, 1.0 / d.rate_hz) / 0.05)  # ~3 Hz first-order smoothing kernel
+        flap = np.stack([np.convolve(rng.normal(0.0, 1.0, len(d)), k, "same") for _ in range(3)], axis=1)
+        d.gyr_rad_s[:] += flap * (2.0 / flap.std())
+    return rec
+
+
 def test_a_knee_that_is_no_hinge_is_named_and_its_leg_flagged(sim_treadmill):
     """A right shank IMU flapping on a loose strap (its rate gets an independent 3-axis component,
     about 2 rad/s RMS, band-limited to ~3 Hz): that knee does not move like a hinge over the warm-up;
@@ -101,14 +116,9 @@ def test_a_knee_that_is_no_hinge_is_named_and_its_leg_flagged(sim_treadmill):
     knee as usual. The right leg's IMUs are kept out of the smoother, so the left leg and the right
     hip keep their accuracy (with them in, the left knee flexion spanned ±177°)."""
     from kinestream.estimator.streaming import StreamingOptions
-    from kinestream.sources import ArraySource, load_recording
+    from kinestream.sources import ArraySource
 
-    rec = load_recording(sim_treadmill / "recording.kcap")
-    d = rec.segments["shank_r"]
-    rng = np.random.default_rng(5)
-    k = np.exp(-np.arange(0, 0.5, 1.0 / d.rate_hz) / 0.05)  # ~3 Hz first-order smoothing kernel
-    flap = np.stack([np.convolve(rng.normal(0.0, 1.0, len(d)), k, "same") for _ in range(3)], axis=1)
-    d.gyr_rad_s[:] += flap * (2.0 / flap.std())
+    rec = _flapping(sim_treadmill, ("shank_r",))
     records = []
     est = StreamingEstimator(StreamingOptions(selfcal_s=5.0, quality_every_s=3.0))
     Pipeline(ArraySource(rec), est, [CallbackListener(records.append)]).run()
@@ -125,6 +135,22 @@ def test_a_knee_that_is_no_hinge_is_named_and_its_leg_flagged(sim_treadmill):
     # measured: 0.6 (knee) and 1.6 (hip) deg without the flapping shank, 6.1 and 2.0 with it
     assert errs["knee_flexion_l"] < 10.0 and errs["hip_flexion_l"] < 4.0
     assert errs["hip_flexion_r"] < 4.0  # fused thigh and pelvis orientations (measured 2.8 deg)
+
+
+def test_a_pelvis_only_smoother_streams_without_failures(sim_treadmill):
+    """Both shanks flapping: both knees fail the hinge test and the smoother holds the pelvis alone.
+    Its keyframes must leave the window without a numerical failure: with angular-velocity variables
+    tied to the static gyro bias alone, iSAM2 merged one into the bias's clique and the fixed-lag
+    smoother could not marginalise it (default 4 s lag: one failure and re-anchor in this 14 s
+    recording, ten in the 100 s qmt full-body one)."""
+    from kinestream.sources import ArraySource
+
+    est = StreamingEstimator()
+    rec = _flapping(sim_treadmill, ("shank_r", "shank_l"))
+    Pipeline(ArraySource(rec), est, []).run()
+    assert est.model_fit["unfit"] == ["knee_r", "knee_l"]
+    assert est.opts.lag_s == 4.0 and est.updates >= 65  # 5 keyframes/s over 14 s
+    assert est.failures == 0 and est.restarts == 0
 
 
 def test_warmup_refinement(sim_treadmill, replay_run):

@@ -67,6 +67,9 @@ def test_qmt_whole_pipeline_runs(qmt_path, tmp_path):
     # its knees fail the hinge test (an orientation-free one too): the data does not fit the body
     # model, and the estimator says so instead of presenting the angles as trustworthy
     assert est.model_fit["unfit"] == ["knee_r", "knee_l"]
+    # the pelvis-only smoother this leaves streams without a numerical failure (a re-anchor loses
+    # the window; before the isolated pelvis lost its angular-velocity variables: 10 in 100 s)
+    assert est.failures == 0 and est.restarts == 0
     # ... and still gives physiological angles (1st-99th percentile inside the bounds)
     p1, p99 = np.percentile(a, [1.0, 99.0], axis=0)
     for i, col in enumerate(ANGLE_COLUMNS):
