@@ -114,8 +114,9 @@ class StreamingOptions:
             determined (calibrated s01-treadmill refined hip adduction 2.01 -> 1.83 deg, its
             difference to the offline solve 1.71 -> 1.17 deg; the solve uses 5 keyframes/s too).
         live_rate_hz: live outputs per second (every n-th grid step, n from the grid rate).
-        lag_s: fixed-lag window; refined angles leave it between ``lag_s`` and ``lag_s +
-            marginalize_every_s`` after their time.
+        lag_s: fixed-lag window; refined angles leave it between about ``lag_s -
+            marginalize_every_s`` and ``lag_s`` plus one keyframe interval after their time (a block
+            leaves once its first keyframe is older than ``lag_s``; the checks run at keyframes).
         marginalize_every_s: keyframes are marginalised in blocks of this length (their keys share
             one timestamp): with iSAM2 a marginalisation re-eliminates the whole window (the oldest
             keyframe sits at the far end of the chain), so it is done once per block, not per keyframe.

@@ -170,7 +170,7 @@ def main(argv: list[str]) -> int:
         limited = itertools.takewhile(lambda s, T=args.latency_s: not (s.t_s > T), src)
         st, col, est = _run(paced(limited, 1.0), args.calibration, opts)
         lat = st.latency_ms
-        lag = opts.lag_s + opts.marginalize_every_s
+        lag = opts.lag_s + 1.0 / opts.keyframe_rate_hz  # the oldest block leaves at the keyframe after lag_s
         print(f"\n== latency at --speed 1.0 ({st.data_s:.1f} s of data; "
               f"warm-up {est.warmup_data_s:.1f} s) ==")
         print(f"live     p50 {lat['live_p50']} ms  p95 {lat['live_p95']} ms  max {lat['live_max']} ms"
