@@ -739,7 +739,13 @@ class StreamingEstimator:
             return bi, bi, time.thread_time() - c0
         opts = SolveOptions(model=replace(self.opts.model,
                                           samples_per_keyframe=self._steps_per_keyframe(data.rate)))
-        priors = None if known is None else priors_from_statics(known, opts.model)
+        # the axes get the smoother's own prior (not the offline solve's tighter one for knee and
+        # ankle axes): the stream starts where that prior lets the gait take them, instead of
+        # drifting there over its first minute with frames and hip adduction offsets in tow
+        # (s02-treadmill calibrated: thigh frames 6-9 deg over 55 s; refined hip adduction
+        # 2.29 -> 1.99, s01-home 1.14 -> 0.98, s01-treadmill 1.60 -> 1.63, ankle +0.03-0.05)
+        priors = None if known is None else priors_from_statics(
+            known, opts.model, axis_sigma=opts.model.noise.axis_prior_sigma_calibrated)
         window = WindowData(data.t, data.acc, data.gyr, data.bias)
         try:
             res = solve_window(window, data.Rf, priors, opts, known, initial=bi)
