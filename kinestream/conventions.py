@@ -101,6 +101,14 @@ def joint_angles_rad(R_prox: np.ndarray, R_dist: np.ndarray, joint: Joint) -> np
     return abc.reshape(rel.shape[:-2] + (3,))
 
 
+def joint_rotation(angles_rad: np.ndarray, joint: Joint) -> np.ndarray:
+    """Inverse of :func:`joint_angles_rad`: R_P^T R_D (…, 3, 3) from clinical angles (…, 3), radians."""
+    a = np.asarray(angles_rad, dtype=float)
+    abc = a * np.asarray(_SIGNS[(joint.name, joint.side)])
+    R = Rotation.from_euler("XYZ", abc.reshape(-1, 3)).as_matrix()
+    return R.reshape(a.shape[:-1] + (3, 3))
+
+
 def all_joint_angles_deg(frames: dict[str, np.ndarray]) -> np.ndarray:
     """The 18 clinical angles, degrees, from anatomical segment frames.
 

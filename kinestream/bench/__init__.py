@@ -1,1 +1,6 @@
 """Benchmarks, run as ``python -m kinestream.bench NAME``; they print tables and never assert timings."""
+
+from pathlib import Path
+
+#: The shared data folder next to the repository (reference recordings, real data).
+SHARED_DIR = Path(__file__).resolve().parents[2].parent / "shared"

@@ -18,13 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
+from kinestream.bench import SHARED_DIR
 from kinestream.capture import CaptureReader, CaptureRecord, CaptureWriter
 from kinestream.conventions import SEGMENTS
 from kinestream.drivers.khub import KhubParser, encode_frame
 from kinestream.drivers.xbus import XbusSampleDecoder, encode_mtdata2
 from kinestream.sources import CaptureSource
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "recordings"
+SHARED = SHARED_DIR / "recordings"
 LIVE_RATE = 7 * 200.0  # samples/s of a live seven-IMU box
 
 

@@ -31,11 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
+from kinestream.bench import SHARED_DIR
 from kinestream.fusion import FusionParams, run_batch
 
 log = logging.getLogger(__name__)
 
-DEFAULT_BROAD = Path(__file__).resolve().parents[2].parent / "shared" / "realdata" / "broad"
+DEFAULT_BROAD = SHARED_DIR / "realdata" / "broad"
 SIM_KINDS = ("treadmill", "home", "calibration")
 #: in-motion start: lead before the motion onset, s, shorter than the rest detector's minimum
 #: (FusionParams.rest_min_s, 1 s) so no rest is detected; the onset is the first sample turning faster

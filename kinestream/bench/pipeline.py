@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from kinestream.angles_file import read_angle_csv
+from kinestream.bench import SHARED_DIR
 from kinestream.conventions import ANGLE_COLUMNS
 from kinestream.estimator.streaming import StreamingEstimator, StreamingOptions
 from kinestream.evaluate import angle_errors, format_table
@@ -39,7 +40,7 @@ from kinestream.sources import open_recording
 
 log = logging.getLogger(__name__)
 
-DEFAULT_REC = Path(__file__).resolve().parents[2].parent / "shared" / "recordings" / "s01-treadmill"
+DEFAULT_REC = SHARED_DIR / "recordings" / "s01-treadmill"
 
 
 class _Collect:

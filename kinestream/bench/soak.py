@@ -35,13 +35,14 @@ from pathlib import Path
 
 import numpy as np
 
+from kinestream.bench import SHARED_DIR
 from kinestream.listeners import Listener
 from kinestream.records import ImuSample, JointAngles
 from kinestream.sources import open_recording
 
 log = logging.getLogger(__name__)
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "recordings"
+SHARED = SHARED_DIR / "recordings"
 DEFAULT_RECORDINGS = ("s01-home", "s01-treadmill")
 _ERROR_KEYS = ("dropped_bytes", "bad_checksums", "counter_gaps", "clock_jumps")
 

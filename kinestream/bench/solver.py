@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from kinestream.angles_file import read_angle_csv
+from kinestream.bench import SHARED_DIR
 from kinestream.evaluate import angle_errors, format_table
 
 GOALS = {"knee_flexion": 1.1, "hip_flexion": 1.3, "hip_adduction": 1.2, "hip_rotation": 2.5,
@@ -45,7 +46,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seconds", type=float, default=None)
     ap.add_argument("--no-calibration", action="store_true")
     ap.add_argument("--recordings", type=Path,
-                    default=Path(__file__).resolve().parents[2].parent / "shared" / "recordings")
+                    default=SHARED_DIR / "recordings")
     args = ap.parse_args(argv)
     from kinestream.estimator.calibration import calibrate_arrays
     from kinestream.estimator.solve import SolveOptions, solve_recording_arrays

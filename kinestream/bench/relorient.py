@@ -1,0 +1,87 @@
+"""``python -m kinestream.bench relorient``: the offline solve's relative IMU orientations against the
+truth, per joint (diagnosis of a reference recording, not an accuracy figure).
+
+The true relative orientation of a joint's two IMUs comes from the true angles and each sensor's
+mounting on its segment (the recording's ``meta.json``: mounting rotation ``R``, IMU frame ->
+segment frame; the truth's anatomical frames are those segment frames). The error rotation,
+est = true · Exp(e), is reported as a rotation vector in the proximal segment's axes (x right,
+y anterior, z up / along the segment), degrees, mean and spread over the recording: a constant z
+component at the hip is a pelvis–thigh relative heading error (see docs/accuracy.md).
+
+Options: ``--recording DIR`` (reference recording folder), ``--calibration FILE`` (else
+self-calibrate), ``--windows N`` (solve only the first N windows; default 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from kinestream.angles_file import read_angle_csv
+from kinestream.bench import SHARED_DIR
+from kinestream.conventions import JOINTS, Joint, joint_rotation, joint_slice
+
+DEFAULT_REC = SHARED_DIR / "recordings" / "s01-treadmill"
+
+
+def mounting_frames(meta: dict) -> dict[str, np.ndarray]:
+    """Segment -> (3, 3) anatomical (segment) axes in IMU coordinates, from ``meta.json`` mountings."""
+    return {seg: np.asarray(m["R"], float).T for seg, m in meta["mounts"].items()}
+
+
+def relative_error_deg(R_prox: np.ndarray, R_dist: np.ndarray, M_prox: np.ndarray, M_dist: np.ndarray,
+                       true_deg: np.ndarray, joint: Joint) -> np.ndarray:
+    """(N, 3) error rotation vectors, degrees, in the proximal segment's axes.
+
+    Args:
+        R_prox, R_dist: (N, 3, 3) estimated IMU -> nav orientations of the joint's two IMUs.
+        M_prox, M_dist: (3, 3) true anatomical axes of the two segments in their IMU frames.
+        true_deg: (N, 3) true clinical angles of the joint, degrees (conventions.md signs).
+    """
+    rel = joint_rotation(np.radians(true_deg), joint)
+    R_true = M_prox @ rel @ M_dist.T  # true R_prox^T R_dist (IMU frames)
+    R_est = np.swapaxes(R_prox, 1, 2) @ R_dist
+    e_dist_imu = Rotation.from_matrix(np.swapaxes(R_true, 1, 2) @ R_est).as_rotvec()
+    # distal IMU frame -> proximal IMU frame (through the true relative orientation) -> proximal axes
+    e_prox_imu = np.einsum("nij,nj->ni", R_true, e_dist_imu)
+    return np.degrees(e_prox_imu @ M_prox)
+
+
+def main(argv: list[str]) -> int:
+    from kinestream.estimator.calibration import load_calibration
+    from kinestream.estimator.solve import SolveOptions, common_grid, solve_recording_arrays, window_slices
+    from kinestream.sources import load_recording
+
+    ap = argparse.ArgumentParser(prog="python -m kinestream.bench relorient",
+                                 description=__doc__.split("\n")[0])
+    ap.add_argument("--recording", type=Path, default=DEFAULT_REC)
+    ap.add_argument("--calibration", type=Path, default=None)
+    ap.add_argument("--windows", type=int, default=1)
+    args = ap.parse_args(argv)
+    meta_path = args.recording / "meta.json"
+    if not meta_path.is_file():
+        ap.error(f"{meta_path} not found: this diagnosis needs a reference recording with its mountings")
+    t, acc, gyr = common_grid(load_recording(args.recording / "recording.kcap"))
+    opts = SolveOptions()
+    n = window_slices(len(t), 1.0 / float(np.median(np.diff(t))), opts.window_s)[:args.windows][-1].stop
+    t, acc, gyr = t[:n], {s: a[:n] for s, a in acc.items()}, {s: g[:n] for s, g in gyr.items()}
+    cal = load_calibration(args.calibration) if args.calibration is not None else None
+    res = solve_recording_arrays(t, acc, gyr, cal, opts)
+    R = {s: np.concatenate([w.R[s] for w in res.windows]) for s in res.windows[0].R}
+    M = mounting_frames(json.loads(meta_path.read_text()))
+    tt, at = read_angle_csv(args.recording / "truth.csv")
+    true = np.stack([np.interp(res.t_s, tt, at[:, i]) for i in range(at.shape[1])], axis=1)
+    print(f"{args.recording.name}, {res.t_s[-1] - res.t_s[0]:.0f} s, calibration "
+          f"{args.calibration or 'self'}: estimated vs true relative IMU orientation, rotation vector in "
+          f"the proximal segment's axes (deg)")
+    print(f"{'joint':8s} {'mean x':>7s} {'y':>6s} {'z':>6s}   {'sd x':>5s} {'y':>5s} {'z':>5s}")
+    for j in JOINTS:
+        e = relative_error_deg(R[j.proximal], R[j.distal], M[j.proximal], M[j.distal],
+                               true[:, joint_slice(j)], j)
+        m, sd = e.mean(axis=0), e.std(axis=0)
+        print(f"{j.key:8s} {m[0]:7.1f} {m[1]:6.1f} {m[2]:6.1f}   {sd[0]:5.1f} {sd[1]:5.1f} {sd[2]:5.1f}")
+    return 0
