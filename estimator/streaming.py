@@ -743,7 +743,8 @@ class StreamingEstimator:
         # ankle axes): the stream starts where that prior lets the gait take them, instead of
         # drifting there over its first minute with frames and hip adduction offsets in tow
         # (s02-treadmill calibrated: thigh frames 6-9 deg over 55 s; refined hip adduction
-        # 2.29 -> 1.99, s01-home 1.14 -> 0.98, s01-treadmill 1.60 -> 1.63, ankle +0.03-0.05)
+        # 2.29 -> 1.99, s01-home 1.14 -> 0.98, s01-treadmill 1.60 -> 1.63; ankle dorsiflexion +0.03-0.07,
+        # see docs/accuracy.md)
         priors = None if known is None else priors_from_statics(
             known, opts.model, axis_sigma=opts.model.noise.axis_prior_sigma_calibrated)
         window = WindowData(data.t, data.acc, data.gyr, data.bias)
