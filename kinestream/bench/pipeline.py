@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from kinestream.angles_file import read_angle_csv
-from kinestream.bench import SHARED_DIR
+from kinestream.bench import DEFAULT_RECORDING
 from kinestream.conventions import ANGLE_COLUMNS
 from kinestream.estimator.streaming import StreamingEstimator, StreamingOptions
 from kinestream.evaluate import angle_errors, format_table
@@ -39,8 +39,6 @@ from kinestream.records import CalibrationState
 from kinestream.sources import open_recording
 
 log = logging.getLogger(__name__)
-
-DEFAULT_REC = SHARED_DIR / "recordings" / "s01-treadmill"
 
 
 class _Collect:
@@ -138,7 +136,7 @@ def _hip_rotation_drift(col: _Collect, truth_csv: Path, skip_s: float) -> dict[s
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m kinestream.bench pipeline",
                                  description=__doc__.split("\n")[0])
-    ap.add_argument("--recording", type=Path, default=DEFAULT_REC,
+    ap.add_argument("--recording", type=Path, default=DEFAULT_RECORDING,
                     help="recording folder (recording.kcap [+ truth.csv]) or a .kcap file")
     ap.add_argument("--calibration", type=Path, default=None, help="calibration file (else self-calibrate)")
     ap.add_argument("--solve-csv", type=Path, default=None, help="'kinestream solve' output to compare with")

@@ -22,10 +22,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from kinestream.angles_file import read_angle_csv
-from kinestream.bench import SHARED_DIR
+from kinestream.bench import DEFAULT_RECORDING
 from kinestream.conventions import JOINTS, Joint, joint_rotation, joint_slice
-
-DEFAULT_REC = SHARED_DIR / "recordings" / "s01-treadmill"
 
 
 def mounting_frames(meta: dict) -> dict[str, np.ndarray]:
@@ -58,7 +56,7 @@ def main(argv: list[str]) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m kinestream.bench relorient",
                                  description=__doc__.split("\n")[0])
-    ap.add_argument("--recording", type=Path, default=DEFAULT_REC)
+    ap.add_argument("--recording", type=Path, default=DEFAULT_RECORDING)
     ap.add_argument("--calibration", type=Path, default=None)
     ap.add_argument("--windows", type=int, default=1)
     args = ap.parse_args(argv)
