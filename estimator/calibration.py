@@ -30,6 +30,7 @@ import numpy as np
 
 from kinestream.conventions import SEGMENTS
 from kinestream.errors import CalibrationError
+from kinestream.estimator import frames
 from kinestream.estimator import keys as K
 from kinestream.estimator.solve import Statics
 
@@ -162,16 +163,6 @@ def joint_excitation(R: dict[str, np.ndarray], gyr_c: dict[str, np.ndarray]) -> 
     return out
 
 
-def knee_axes_right(R: dict[str, np.ndarray], st: Statics) -> np.ndarray:
-    """Pelvis right direction in the pelvis IMU frame from both knee axes (which point right), mean
-    over the task and made horizontal (⟂ pelvis up): robust when the hips move in every DOF."""
-    k = sum(np.einsum("nji,njk,k->ni", R["pelvis"], R[f"thigh_{s}"], st.axes[f"knee_{s}@thigh_{s}"])
-            for s in ("r", "l")).mean(axis=0)
-    up = np.asarray(st.pelvis_up, float)
-    k = k - (k @ up) * up
-    return k / np.linalg.norm(k)
-
-
 def calibrate_arrays(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str, np.ndarray],
                      opts=None, source: str = "") -> Calibration:
     """Batch LM over a whole calibration task (one window) with data-driven priors.
@@ -197,7 +188,7 @@ def calibrate_arrays(t_s: np.ndarray, acc: dict[str, np.ndarray], gyr: dict[str,
     gyr_c = {s: gyr[s] - res.statics.gyr_bias[s] for s in SEGMENTS}
     exc = joint_excitation(res.R, gyr_c)
     if res.statics.pelvis_right is not None:
-        res.statics.pelvis_right = knee_axes_right(res.R, res.statics)
+        res.statics.pelvis_right = frames.knee_axes_right(res.R, res.statics.axes, res.statics.pelvis_up)
     fit = {"converged": bool(res.converged), "error_initial": float(res.error_initial),
            "error_final": float(res.error_final), "iterations": int(res.iterations),
            "runtime_s": float(res.runtime_s), "duration_s": float(t_s[-1] - t_s[0])}

@@ -10,9 +10,14 @@ x, y, z axes written in IMU coordinates), so the anatomical frame in nav is ``R_
 * shank: x = knee axis (shank frame), z = knee centre − ankle centre, axis master.
   For a knee that does not move like a hinge the knee axis is poorly determined and the long axis
   (joint centres, identified from accelerations) is kept exactly instead (:func:`frame_long_axis_master`).
-* foot: no standing pose is needed: the foot frame is the shank frame carried by the *mean* relative
-  shank→foot orientation of the recording, so the ankle angles are measured from the mean foot pose
-  (offsets are removed; relative angles keep their axes).
+* shank, for the ankle (``ANKLE_SHANK``): x = ankle axis (shank frame), z as above, axis master.
+  The ankle is measured by ISB from the tibia's intermalleolar axis and the knee by Grood–Suntay from
+  its plateau; the two axes differ (tibial torsion; a knee axis that takes up the gait's coupled
+  adduction and rotation), and the ankle's proximal frame turns dorsiflexion into inversion and
+  rotation in proportion to its error. Without an ankle axis (ankle hinge off) the knee's is used.
+* foot: no standing pose is needed: the foot frame is the ankle's shank frame carried by the *mean*
+  relative shank→foot orientation of the recording, so the ankle angles are measured from the mean
+  foot pose (offsets are removed; relative angles keep their axes).
 
 Angles: :func:`kinestream.conventions.all_joint_angles_deg` (conventions.md signs and names).
 """
@@ -22,6 +27,10 @@ from __future__ import annotations
 import numpy as np
 
 from kinestream.conventions import all_joint_angles_deg
+
+#: Side -> key of the shank frame the ankle angles use (x from the ankle axis), next to the segment
+#: frames in an M dict.
+ANKLE_SHANK: dict[str, str] = {s: f"shank_{s}@ankle" for s in ("r", "l")}
 
 
 def _unit(v) -> np.ndarray:
@@ -70,9 +79,24 @@ def foot_frame(R_shank: np.ndarray, M_shank: np.ndarray, R_foot: np.ndarray) -> 
     return mean_rotation(rel) @ M_shank
 
 
+def knee_axes_right(R: dict[str, np.ndarray], axes: dict[str, np.ndarray], pelvis_up) -> np.ndarray:
+    """Pelvis right direction in the pelvis IMU frame from both knee axes (which point right).
+
+    ``R``: segment -> (N, 3, 3) IMU -> nav orientations; ``axes``: unit axes in IMU frames (uses
+    ``knee_{r,l}@thigh_{r,l}``); ``pelvis_up``: up in the pelvis IMU frame. The mean over the span,
+    made horizontal (⟂ up): robust when the hips move in every DOF, and needs no hip axis.
+    """
+    k = sum(np.einsum("nji,njk,k->ni", R["pelvis"], R[f"thigh_{s}"], axes[f"knee_{s}@thigh_{s}"])
+            for s in ("r", "l")).mean(axis=0)
+    up = np.asarray(pelvis_up, float)
+    k = k - (k @ up) * up
+    return k / np.linalg.norm(k)
+
+
 def static_frames(vectors: dict[str, np.ndarray], axes: dict[str, np.ndarray], pelvis_up: np.ndarray,
                   pelvis_right: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """M of pelvis, thighs and shanks from vectors and axes (foot frames need orientations).
+    """M of pelvis, thighs and shanks, and the ankles' shank frames (:data:`ANKLE_SHANK`, where the
+    ankle axes exist), from vectors and axes (foot frames need orientations).
 
     ``pelvis_right``: optional right direction in the pelvis IMU frame to use instead of the
     hip-centre line (when the hips were not excited enough to place the hip centres).
@@ -83,9 +107,19 @@ def static_frames(vectors: dict[str, np.ndarray], axes: dict[str, np.ndarray], p
     for s in ("r", "l"):
         M[f"thigh_{s}"] = frame_axis_master(axes[f"knee_{s}@thigh_{s}"],
                                             vectors[f"thigh_{s}>hip_{s}"] - vectors[f"thigh_{s}>knee_{s}"])
-        M[f"shank_{s}"] = frame_axis_master(axes[f"knee_{s}@shank_{s}"],
-                                            vectors[f"shank_{s}>knee_{s}"] - vectors[f"shank_{s}>ankle_{s}"])
+        long_axis = vectors[f"shank_{s}>knee_{s}"] - vectors[f"shank_{s}>ankle_{s}"]
+        knee = np.asarray(axes[f"knee_{s}@shank_{s}"], float)
+        M[f"shank_{s}"] = frame_axis_master(knee, long_axis)
+        ankle = axes.get(f"ankle_{s}@shank_{s}")
+        if ankle is not None:
+            ankle = np.asarray(ankle, float)
+            M[ANKLE_SHANK[s]] = frame_axis_master(ankle if ankle @ knee >= 0 else -ankle, long_axis)
     return M
+
+
+def ankle_shank(M: dict[str, np.ndarray], side: str) -> np.ndarray:
+    """The shank frame of the ankle on ``side``: :data:`ANKLE_SHANK` if present, else the shank's."""
+    return M.get(ANKLE_SHANK[side], M[f"shank_{side}"])
 
 
 def segment_frames(R_imu: dict[str, np.ndarray], M: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -94,5 +128,8 @@ def segment_frames(R_imu: dict[str, np.ndarray], M: dict[str, np.ndarray]) -> di
 
 
 def joint_angles_deg(R_imu: dict[str, np.ndarray], M: dict[str, np.ndarray]) -> np.ndarray:
-    """(N, 18) joint angles, degrees, conventions.md order and signs."""
-    return all_joint_angles_deg(segment_frames(R_imu, M))
+    """(N, 18) joint angles, degrees, conventions.md order and signs; the ankles from their shank
+    frames (:data:`ANKLE_SHANK`) where ``M`` has them."""
+    ankle = {f"ankle_{s}": R_imu[f"shank_{s}"] @ M[k] for s, k in ANKLE_SHANK.items()
+             if k in M and f"shank_{s}" in R_imu}
+    return all_joint_angles_deg(segment_frames(R_imu, M), proximal=ankle)

@@ -85,7 +85,8 @@ class Statics:
     gyr_bias: dict[str, np.ndarray] = field(default_factory=dict)
     acc_bias: dict[str, np.ndarray] = field(default_factory=dict)
     #: right direction of the pelvis in its IMU frame when the hip centres were not observable (the
-    #: hips moved ~1-DOF): the shared pelvis hip axis; None = use the hip-centre line (Eq. 2).
+    #: hips moved ~1-DOF): the shared pelvis hip axis (without a hip hinge, the knee axes' mean);
+    #: None = use the hip-centre line (Eq. 2).
     pelvis_right: np.ndarray | None = None
 
     def frames(self) -> dict[str, np.ndarray]:
@@ -198,7 +199,10 @@ def _extract(values: gtsam.Values, kf: np.ndarray, opts: ModelOptions, pelvis_up
     gb = {s: np.array(values.atConstantBias(K.bias(s)).gyroscope()) for s in SEGMENTS}
     ab = {s: np.array(values.atConstantBias(K.bias(s)).accelerometer()) for s in SEGMENTS}
     k = axes.get("hip@pelvis")
-    if k is not None:
+    if k is None and pelvis_right is True:
+        # no hip hinge (ModelOptions.hip_hinge off), hip centres not located: the knee axes say right
+        pelvis_right = frames.knee_axes_right(R_kf, axes, pelvis_up)
+    elif k is not None:
         line = vecs["pelvis>hip_r"] - vecs["pelvis>hip_l"]
         line = line / np.linalg.norm(line)
         if pelvis_right is True or np.degrees(np.arccos(np.clip(line @ k, -1.0, 1.0))) > PELVIS_LINE_TOL_DEG:
@@ -352,8 +356,8 @@ def window_frames(res: WindowResult, foot: dict[str, np.ndarray] | None = None) 
     M = res.statics.frames()
     for s in ("r", "l"):
         f = f"foot_{s}"
-        M[f] = foot[f] if foot and f in foot else frames.foot_frame(res.R[f"shank_{s}"], M[f"shank_{s}"],
-                                                                     res.R[f])
+        M[f] = foot[f] if foot and f in foot else frames.foot_frame(res.R[f"shank_{s}"],
+                                                                     frames.ankle_shank(M, s), res.R[f])
     return M
 
 

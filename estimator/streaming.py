@@ -261,6 +261,12 @@ _SIGNS = _probe_signs()
 _HIP_SIGN = {j.side: float(_SIGNS[i][2]) for i, j in enumerate(JOINTS) if j.name == "hip"}
 _PROX = np.array([_SEG_INDEX[j.proximal] for j in JOINTS])
 _DIST = np.array([_SEG_INDEX[j.distal] for j in JOINTS])
+#: Rows of an anatomical frame stack M: the seven segments (SEGMENTS order), then the ankles' shank
+#: frames (:data:`frames.ANKLE_SHANK`, right then left).
+_FRAME_ROWS = SEGMENTS + tuple(frames.ANKLE_SHANK[s] for s in ("r", "l"))
+_ANKLE_ROW = {s: _FRAME_ROWS.index(frames.ANKLE_SHANK[s]) for s in ("r", "l")}
+#: Per joint, the row of M that holds its proximal frame (the ankles: their shank frames).
+_PROX_ROW = np.array([_ANKLE_ROW[j.side] if j.name == "ankle" else _SEG_INDEX[j.proximal] for j in JOINTS])
 #: Per segment, the angle columns of the joints it belongs to.
 _COLUMNS_OF = {seg: np.array([c for j, joint in enumerate(JOINTS) if seg in (joint.proximal, joint.distal)
                               for c in range(joint_slice(joint).start, joint_slice(joint).stop)])
@@ -298,10 +304,12 @@ def angles_deg(R_seg: np.ndarray, M: np.ndarray) -> np.ndarray:
 
     Args:
         R_seg: (N, 7, 3, 3) IMU→nav orientations, SEGMENTS order.
-        M: (7, 3, 3) anatomical frame of each segment in its IMU frame (columns x, y, z).
+        M: (9, 3, 3) anatomical frames in their IMU frames (columns x, y, z), rows
+            :data:`_FRAME_ROWS` (the seven segments, then the ankles' shank frames).
     """
-    A = R_seg @ M[None]  # anatomical → nav
-    rel = np.swapaxes(A[:, _PROX], -1, -2) @ A[:, _DIST]  # (N, 6, 3, 3)
+    A_prox = R_seg[:, _PROX] @ M[_PROX_ROW][None]  # anatomical → nav
+    A_dist = R_seg[:, _DIST] @ M[_DIST][None]
+    rel = np.swapaxes(A_prox, -1, -2) @ A_dist  # (N, 6, 3, 3)
     # JOINTS order is the column order (joint_slice(JOINTS[j]) = 3j … 3j + 2)
     return np.degrees(so3.euler_xyz(rel) * _SIGNS).reshape(len(rel), 18)
 
@@ -476,7 +484,7 @@ def _knee_fits(j: init.JointInit | None) -> bool:
 
 def _foot_frames(R: dict[str, np.ndarray], M: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Both feet's anatomical frames from warm-up orientations R and the shank frames in M."""
-    return {f"foot_{s}": frames.foot_frame(R[f"shank_{s}"], M[f"shank_{s}"], R[f"foot_{s}"])
+    return {f"foot_{s}": frames.foot_frame(R[f"shank_{s}"], frames.ankle_shank(M, s), R[f"foot_{s}"])
             for s in ("r", "l")}
 
 #: The shared hip flexion axis of the pelvis IMU (the principal direction of both hips' relative
@@ -942,7 +950,8 @@ class StreamingEstimator:
             self._unfit_segs |= {f"thigh_{side}", f"shank_{side}", f"foot_{side}"}
 
     def _held_frames(self, bi: init.BodyInit, pelvis_up: np.ndarray) -> np.ndarray:
-        """(7, 3, 3) anatomical frames for the joints of legs that fail the model fit.
+        """(9, 3, 3) anatomical frames (rows :data:`_FRAME_ROWS`) for the joints of legs that fail the
+        model fit.
 
         As :meth:`_frames` from the identification ``bi`` (made with constant relative headings),
         except for such a leg: the identified knee axes assume the hinge the data
@@ -951,7 +960,8 @@ class StreamingEstimator:
         knee axis only as the direction of x; the shank frame keeps its long axis and takes as x the
         thigh's x carried into the shank IMU at the mean relative orientation of the warm-up (one
         knee axis for both segments, so knee rotation is measured from the mean pose, not from the
-        disagreement of two poorly determined axes); the foot frame follows that shank frame.
+        disagreement of two poorly determined axes); the ankle (its shank frame) and the foot frame
+        follow that shank frame.
         """
         R_end = np.stack([bi.R[seg][-1] for seg in SEGMENTS])
         v, ax = bi.vectors, bi.axes
@@ -964,7 +974,8 @@ class StreamingEstimator:
             R_st = frames.mean_rotation(np.swapaxes(bi.R[f"shank_{s}"], 1, 2) @ bi.R[f"thigh_{s}"])
             M[sh] = frames.frame_long_axis_master(R_st @ M[th][:, 0],
                                                   v[f"shank_{s}>knee_{s}"] - v[f"shank_{s}>ankle_{s}"])
-            M[ft] = frames.foot_frame(bi.R[f"shank_{s}"], M[sh], bi.R[f"foot_{s}"])
+            M[_ANKLE_ROW[s]] = M[sh]
+            M[ft] = frames.foot_frame(bi.R[f"shank_{s}"], M[_ANKLE_ROW[s]], bi.R[f"foot_{s}"])
         return M
 
     def _publishable(self, t_s: float, angles: np.ndarray, std: np.ndarray, missing: tuple[str, ...],
@@ -1213,8 +1224,9 @@ class StreamingEstimator:
 
     def _frames(self, vectors: dict, axes: dict, pelvis_up: np.ndarray, R_last: np.ndarray | None,
                 foot_M: dict[str, np.ndarray]) -> np.ndarray:
-        """(7, 3, 3) anatomical frames (SEGMENTS order) from static vectors and axes, the pelvis up
-        direction, the newest orientation estimates R_last (7, 3, 3, IMU→nav) and the foot frames."""
+        """(9, 3, 3) anatomical frames (rows :data:`_FRAME_ROWS`) from static vectors and axes, the
+        pelvis up direction, the newest orientation estimates R_last (7, 3, 3, IMU→nav) and the foot
+        frames."""
         right = None
         if "hip@pelvis" in axes and self._pelvis_right_from_hip_axis(vectors, axes):
             right = np.asarray(axes["hip@pelvis"], float)
@@ -1228,7 +1240,9 @@ class StreamingEstimator:
                     right = -right
         M = frames.static_frames(vectors, axes, pelvis_up, pelvis_right=right)
         M.update(foot_M)
-        return np.stack([M[s] for s in SEGMENTS])
+        for s in ("r", "l"):
+            M[frames.ANKLE_SHANK[s]] = frames.ankle_shank(M, s)
+        return np.stack([M[row] for row in _FRAME_ROWS])
 
     def _pelvis_right_from_hip_axis(self, vectors: dict, axes: dict) -> bool:
         """Whether the pelvis right axis must come from the shared hip flexion axis.

@@ -109,23 +109,26 @@ def joint_rotation(angles_rad: np.ndarray, joint: Joint) -> np.ndarray:
     return R.reshape(a.shape[:-1] + (3, 3))
 
 
-def all_joint_angles_deg(frames: dict[str, np.ndarray]) -> np.ndarray:
+def all_joint_angles_deg(frames: dict[str, np.ndarray],
+                         proximal: dict[str, np.ndarray] | None = None) -> np.ndarray:
     """The 18 clinical angles, degrees, from anatomical segment frames.
 
     Args:
         frames: segment name -> (N, 3, 3) anatomical frame -> nav. Missing segments give NaN for
             every joint that uses them.
+        proximal: optional joint key (e.g. ``ankle_r``) -> (N, 3, 3) proximal frame -> nav to use
+            for that joint instead of ``frames[joint.proximal]``.
 
     Returns:
         (N, 18) degrees in :data:`ANGLE_COLUMNS` order.
     """
     n = len(next(iter(frames.values())))
     out = np.full((n, len(ANGLE_COLUMNS)), np.nan)
+    proximal = proximal or {}
     for joint in JOINTS:
-        if joint.proximal in frames and joint.distal in frames:
-            out[:, joint_slice(joint)] = np.degrees(
-                joint_angles_rad(frames[joint.proximal], frames[joint.distal], joint)
-            )
+        prox = proximal.get(joint.key, frames.get(joint.proximal))
+        if prox is not None and joint.distal in frames:
+            out[:, joint_slice(joint)] = np.degrees(joint_angles_rad(prox, frames[joint.distal], joint))
     return out
 
 

@@ -47,6 +47,31 @@ def test_self_calibrated_solve_on_simulated_walk(short_walk):
     assert w.error_final < w.error_initial
 
 
+def test_solve_without_the_hip_hinge(short_walk):
+    """ModelOptions.hip_hinge off with a calibration whose hip centres were not located (its
+    ``pelvis_right`` set): there is no hip axis, so the pelvis right direction comes from the knee
+    axes; the hips are still measured."""
+    from dataclasses import replace
+
+    sim, t, acc, gyr = short_walk
+    opts = solve.SolveOptions(window_s=10.0, max_restarts=0)
+    opts = replace(opts, model=replace(opts.model, hip_hinge=False))
+    n = int(10.0 / np.median(np.diff(t)))
+    t, acc, gyr = t[:n], {s: a[:n] for s, a in acc.items()}, {s: g[:n] for s, g in gyr.items()}
+    known = solve.solve_recording_arrays(t, acc, gyr, None, opts).windows[0].statics
+    known.pelvis_right = np.array([1.0, 0.0, 0.0])  # only "not located" matters, not the value
+    res = solve.solve_recording_arrays(t, acc, gyr, calibration.Calibration(known, {}, {}, ""), opts)
+    st = res.windows[0].statics
+    assert "hip@pelvis" not in st.axes
+    # the right direction is horizontal in the pelvis frame and along the knee axes (pointing right)
+    assert abs(st.pelvis_right @ st.pelvis_up) < 1e-9
+    assert st.pelvis_right @ st.frames()["pelvis"][:, 0] == pytest.approx(1.0)
+    assert np.isfinite(res.angles_deg).all()
+    errs = angle_errors(res.t_s, res.angles_deg, sim.truth.t_s, sim.truth.angles_deg, (1.0, 9.0))
+    assert _rel(errs, "hip_flexion") < 3.0
+    assert _rel(errs, "knee_flexion") < 2.0
+
+
 def test_calibration_file_round_trip(tmp_path):
     rng = np.random.default_rng(0)
     from kinestream.estimator import keys as K

@@ -129,3 +129,60 @@ def test_frame_long_axis_master_keeps_z_exactly():
     np.testing.assert_allclose(M_ := frames.frame_long_axis_master(x_perp, z_axis),
                                frames.frame_axis_master(x_perp, z_axis), atol=1e-12)
     assert M_[:, 0] @ x_perp > 0
+
+
+def _shank_statics(rng, torsion_rad):
+    """Shank vectors and axes in a random IMU frame: the ankle axis turned about the shank's long
+    axis from the knee axis by ``torsion_rad`` (the other segments get arbitrary valid values)."""
+    M_true = Rotation.random(random_state=rng).as_matrix()  # shank anatomical axes in IMU coords
+    knee, long_axis = M_true[:, 0], M_true[:, 2]
+    ankle = _rot(long_axis, torsion_rad) @ knee
+    vectors = {"pelvis>hip_r": np.array([0.09, 0.0, 0.0]), "pelvis>hip_l": np.array([-0.09, 0.0, 0.0])}
+    axes = {}
+    for s in ("r", "l"):
+        vectors[f"thigh_{s}>hip_{s}"] = np.array([0.0, 0.0, 0.2])
+        vectors[f"thigh_{s}>knee_{s}"] = np.array([0.0, 0.0, -0.25])
+        axes[f"knee_{s}@thigh_{s}"] = np.array([1.0, 0.0, 0.0])
+        vectors[f"shank_{s}>knee_{s}"] = 0.15 * long_axis
+        vectors[f"shank_{s}>ankle_{s}"] = -0.3 * long_axis
+        axes[f"knee_{s}@shank_{s}"] = knee
+        axes[f"ankle_{s}@shank_{s}"] = -ankle if s == "l" else ankle  # an axis' sign is arbitrary
+    return vectors, axes, ankle
+
+
+def test_ankle_angles_use_the_ankle_axis_and_the_knee_keeps_its_own():
+    """Tibial torsion of 20°: a pure dorsiflexion about the ankle axis reads as dorsiflexion only,
+    not leaking into inversion and rotation as it would in the knee-axis shank frame; the knee
+    angles are measured in the knee-axis shank frame (ISB ankle, Grood–Suntay knee)."""
+    rng = np.random.default_rng(8)
+    vectors, axes, ankle = _shank_statics(rng, np.radians(20.0))
+    M = frames.static_frames(vectors, axes, np.array([0.0, 0.0, 1.0]))
+    for s in ("r", "l"):
+        np.testing.assert_allclose(frames.ankle_shank(M, s)[:, 0], ankle, atol=1e-12)
+        np.testing.assert_allclose(M[f"shank_{s}"][:, 0], axes[f"knee_{s}@shank_{s}"], atol=1e-12)
+    R = {s: Rotation.random(random_state=rng).as_matrix()[None] for s in
+         ("pelvis", "thigh_r", "thigh_l", "shank_r", "shank_l")}
+    for s in ("r", "l"):
+        # the foot frame at the mean pose, then the foot dorsiflexed by 12° about the ankle axis (nav)
+        M[f"foot_{s}"] = Rotation.random(random_state=rng).as_matrix()
+        R[f"foot_{s}"] = (R[f"shank_{s}"][0] @ frames.ankle_shank(M, s) @ M[f"foot_{s}"].T)[None]
+    base = frames.joint_angles_deg(R, M)[0]
+    np.testing.assert_allclose(base[[_col(f"ankle_{d}_{s}") for s in "rl" for d in
+                                     ("dorsiflexion", "inversion", "rotation")]], 0.0, atol=1e-9)
+    for s in ("r", "l"):
+        R[f"foot_{s}"] = (_rot(R[f"shank_{s}"][0] @ ankle, np.radians(12.0)) @ R[f"foot_{s}"][0])[None]
+    diff = frames.joint_angles_deg(R, M)[0] - base
+    for s in ("r", "l"):
+        assert diff[_col(f"ankle_dorsiflexion_{s}")] == pytest.approx(12.0, abs=1e-9)
+        assert diff[_col(f"ankle_inversion_{s}")] == pytest.approx(0.0, abs=1e-9)
+        assert diff[_col(f"ankle_rotation_{s}")] == pytest.approx(0.0, abs=1e-9)
+    # the knee's angles come from the knee-axis shank frame, untouched by the ankle axis
+    M_knee_only = {k: v for k, v in M.items() if k not in frames.ANKLE_SHANK.values()}
+    knee_cols = [_col(f"knee_{d}_{s}") for s in "rl" for d in ("flexion", "adduction", "rotation")]
+    np.testing.assert_allclose(frames.joint_angles_deg(R, M)[0][knee_cols],
+                               frames.joint_angles_deg(R, M_knee_only)[0][knee_cols], atol=1e-12)
+    # without ankle axes (ankle hinge off) the ankle falls back to the knee-axis shank frame
+    no_ankle = {k: v for k, v in axes.items() if not k.startswith("ankle")}
+    M2 = frames.static_frames(vectors, no_ankle, np.array([0.0, 0.0, 1.0]))
+    assert not set(frames.ANKLE_SHANK.values()) & set(M2)
+    np.testing.assert_allclose(frames.ankle_shank(M2, "r"), M2["shank_r"])

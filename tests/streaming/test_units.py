@@ -10,7 +10,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
+from kinestream.estimator import frames
 from kinestream.estimator.streaming import (
+    _FRAME_ROWS,
     HipRotationAnchor,
     angles_deg,
     hip_rotation_factor,
@@ -124,9 +126,24 @@ def test_hip_anchor_holds_the_mean_since_calibration_and_reports_a_trend():
     assert wrap.target_deg["r"] == pytest.approx(180.25, abs=1e-9)
 
 
+def test_streaming_angles_match_the_offline_angles_with_the_ankle_shank_frames():
+    rng = np.random.default_rng(3)
+    R = Rotation.random(4 * 7, random_state=rng).as_matrix().reshape(4, 7, 3, 3)
+    M = Rotation.random(len(_FRAME_ROWS), random_state=rng).as_matrix()
+    offline = frames.joint_angles_deg({s: R[:, i] for i, s in enumerate(SEGMENTS)},
+                                      dict(zip(_FRAME_ROWS, M, strict=True)))
+    np.testing.assert_allclose(angles_deg(R, M), offline, atol=1e-9)
+    # the ankles' shank frames matter (rows 7, 8), and only for the ankle columns
+    M2 = M.copy()
+    M2[7:] = M[[SEGMENTS.index("shank_r"), SEGMENTS.index("shank_l")]]
+    changed = np.any(np.abs(angles_deg(R, M2) - angles_deg(R, M)) > 1e-6, axis=0)
+    assert [c for c, ch in zip(ANGLE_COLUMNS, changed, strict=True) if ch] == [
+        c for c in ANGLE_COLUMNS if c.startswith("ankle")]
+
+
 def test_hip_rotation_matches_the_angle_table_and_the_factor_pulls_it():
     R = Rotation.random(7, random_state=4).as_matrix()
-    M = Rotation.random(7, random_state=5).as_matrix()
+    M = Rotation.random(9, random_state=5).as_matrix()
     a = angles_deg(R[None], M)[0]
     for side, seg, sign in (("r", 1, 1.0), ("l", 2, -1.0)):
         assert math.degrees(hip_rotation_rad(R[0], R[seg], M[0], M[seg], sign)) == pytest.approx(
