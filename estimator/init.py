@@ -69,6 +69,21 @@ class BodyInit:
     joints: dict[str, JointInit] = field(default_factory=dict)  #: joint key -> details
 
 
+#: The shared hip flexion axis of the pelvis IMU (the principal direction of both hips' relative
+#: rates) defines the pelvis right axis of a self-calibration only if at least one hip's relative
+#: rate has a dominant axis: second/first singular value at most this. Simulated treadmill walking
+#: (s01, s02) gives 0.31-0.40; in the qmt full-body warm-up (seated, legs swinging) the hips give
+#: 0.63-0.74 and that axis lies 74° from the hip-centre line, which is then used instead.
+HIP_AXIS_MAX_RATIO = 0.5
+
+
+def hip_axis_defined(bi: BodyInit) -> bool:
+    """Whether at least one hip of the identification ``bi`` rotated about a dominant axis
+    (:data:`HIP_AXIS_MAX_RATIO`), so that the shared hip axis can stand for the pelvis right axis."""
+    ratios = [j.axis_ratio for k, j in bi.joints.items() if k.startswith("hip_")]
+    return not ratios or min(ratios) <= HIP_AXIS_MAX_RATIO
+
+
 def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float = INIT_LOWPASS_HZ) -> np.ndarray:
     """Zero-phase 2nd-order Butterworth low-pass along axis 0."""
     if len(x) < 20 or cutoff_hz >= 0.5 * rate_hz:

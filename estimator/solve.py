@@ -271,7 +271,8 @@ def _drift_correct(values: gtsam.Values, t_kf: np.ndarray, kf_count: int, static
 
 def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: StaticPriors | None,
                  opts: SolveOptions, known: Statics | None = None,
-                 carry: Statics | None = None, initial: init.BodyInit | None = None) -> WindowResult:
+                 carry: Statics | None = None, initial: init.BodyInit | None = None,
+                 from_recording: bool = False) -> WindowResult:
     """Initialise, build and solve one window; returns full-rate orientations and statics.
 
     Args:
@@ -283,6 +284,10 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
             the calibrated axis sigma, so consecutive windows share one pelvis frame.
         initial: the window's :func:`init.initialise` result if the caller has it already (same
             arguments: ``known`` vectors and non-hip axes); computed here otherwise.
+        from_recording: a self-calibration (``priors`` None) from an ordinary recording rather than
+            a calibration task: walking does not locate the hip centres (paper §2), so the pelvis
+            right axis is the shared hip axis wherever the hips have one
+            (:func:`init.hip_axis_defined`, the streaming warm-up's rule).
     """
     t0, c0 = time.perf_counter(), time.process_time()
     rate = 1.0 / float(np.median(np.diff(data.t_s)))
@@ -302,7 +307,11 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
         from kinestream.estimator.calibration import joint_excitation
 
         exc = joint_excitation(bi.R, gyr_c)
-        if not all(exc[f"hip_{s}"]["well_excited"] for s in ("r", "l")):
+        if from_recording and init.hip_axis_defined(bi):
+            pelvis_right = True
+            log.info("self-calibration from walking: the hip centres are not located; pelvis right = "
+                     "hip hinge axis")
+        elif not all(exc[f"hip_{s}"]["well_excited"] for s in ("r", "l")):
             pelvis_right = True
             log.info("hips moved about one axis only (ratios %.2f/%.2f): pelvis right = hip hinge axis",
                      exc["hip_r"]["ratio"], exc["hip_l"]["ratio"])
@@ -459,7 +468,7 @@ def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | N
         rate = 1.0 / float(np.median(np.diff(t)))
         first = window_slices(len(t), rate, opts.window_s)[0]
         R_f, bg = fuse(t[first], {s: acc[s][first] for s in SEGMENTS}, {s: gyr[s][first] for s in SEGMENTS})
-        res0 = solve_window(window_data(t, acc, gyr, bg, first), R_f, None, opts)
+        res0 = solve_window(window_data(t, acc, gyr, bg, first), R_f, None, opts, from_recording=True)
         known = res0.statics
         nz = opts.model.noise
         priors = priors_from_statics(known, opts.model, vector_sigma=nz.vector_prior_sigma,

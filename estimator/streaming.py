@@ -487,13 +487,6 @@ def _foot_frames(R: dict[str, np.ndarray], M: dict[str, np.ndarray]) -> dict[str
     return {f"foot_{s}": frames.foot_frame(R[f"shank_{s}"], frames.ankle_shank(M, s), R[f"foot_{s}"])
             for s in ("r", "l")}
 
-#: The shared hip flexion axis of the pelvis IMU (the principal direction of both hips' relative
-#: rates) defines the pelvis right axis of a self-calibration only if at least one hip's relative
-#: rate over the warm-up has a dominant axis: second/first singular value at most this. Simulated
-#: treadmill walking (s01, s02) gives 0.31-0.40; in the qmt full-body warm-up (seated, legs
-#: swinging) the hips give 0.63-0.74 and that axis lies 74° from the hip-centre line, which is then
-#: used instead.
-HIP_AXIS_MAX_RATIO = 0.5
 
 
 # ------------------------------------------------------------------------------------ the estimator
@@ -809,8 +802,7 @@ class StreamingEstimator:
         axes_known = self._carried_axes()
         self._set_unpublished(absent)
         self._check_model_fit(bi)
-        hip_ratios = [j.axis_ratio for k, j in bi.joints.items() if k.startswith("hip_")]
-        self._hip_axis_defined = not hip_ratios or min(hip_ratios) <= HIP_AXIS_MAX_RATIO
+        self._hip_axis_defined = init.hip_axis_defined(bi)
         if known is not None and known.pelvis_up is not None:
             pelvis_up = np.asarray(known.pelvis_up, float)
         elif "pelvis" in absent:
@@ -1249,7 +1241,7 @@ class StreamingEstimator:
 
         Self-calibrated from ordinary walking, the hip centres are not identifiable (paper §2), so the
         hip axis is used, unless neither hip had a dominant rotation axis during the warm-up
-        (:data:`HIP_AXIS_MAX_RATIO`): then that axis is not the flexion axis and the hip-centre line
+        (:data:`init.HIP_AXIS_MAX_RATIO`): then that axis is not the flexion axis and the hip-centre line
         is the better estimate. A calibration whose pelvis IMU barely rotated says so (``pelvis_right``
         set); otherwise the hip-centre line is used unless it is far from the hip axis (the same rule
         as the offline solve).

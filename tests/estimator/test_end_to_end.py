@@ -133,3 +133,21 @@ def test_joint_excitation_tells_hinge_from_multi_dof_motion():
     assert exc["hip_r"]["ratio"] < 0.05 and not exc["hip_r"]["well_excited"]
     assert exc["hip_l"]["ratio"] > 0.5 and exc["hip_l"]["well_excited"]
     assert exc["hip_r"]["moved"] and not exc["knee_r"]["moved"]
+
+
+def test_self_calibrated_home_walk_keeps_one_pelvis_frame():
+    """Self-calibrated from a home walk (turns, starts, stops): walking does not locate the hip
+    centres, so their line must not define the pelvis frame window by window (it moved 10° between
+    two windows of this walk and hip rotation read 4.9/5.1° relative RMSE); the shared hip axis does."""
+    from kinestream.sim import simulate
+    from kinestream.sim.recording import to_recording
+
+    sim = simulate("home", 40.0, seed=5)
+    t, acc, gyr = solve.common_grid(to_recording(sim))
+    res = solve.solve_recording_arrays(t, acc, gyr, None, solve.SolveOptions(window_s=20.0, max_restarts=1))
+    assert all(w.statics.pelvis_right is not None for w in res.windows)
+    x0, x1 = (solve.window_frames(w)["pelvis"][:, 0] for w in res.windows)
+    assert np.degrees(np.arccos(np.clip(x0 @ x1, -1.0, 1.0))) < 3.0
+    errs = angle_errors(res.t_s, res.angles_deg, sim.truth.t_s, sim.truth.angles_deg, (1.0, 39.0))
+    assert _rel(errs, "hip_rotation") < 2.0
+    assert _rel(errs, "hip_adduction") < 1.5
