@@ -4,13 +4,15 @@ All seven IMUs are first resampled onto one common time grid (the pelvis clock, 
 :func:`kinestream.estimator.solve.common_grid`). A keyframe is placed every ``samples_per_keyframe``
 samples: keyframe ``k`` sits at sample ``k·N`` and its angular-velocity variable is tied to that very
 sample (bioslam used the sample before, one sample off the keyframe time). The IMU factor between
-keyframes ``k`` and ``k+1`` preintegrates samples ``k·N … (k+1)·N − 1`` with their own time steps.
+keyframes ``k`` and ``k+1`` preintegrates the intervals from sample ``k·N`` to ``(k+1)·N``, each with
+its own time step and the midpoint values of :func:`interval_samples`.
 """
 
 from __future__ import annotations
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 def keyframe_indices(n_samples: int, samples_per_keyframe: int) -> np.ndarray:
@@ -23,26 +25,32 @@ def keyframe_indices(n_samples: int, samples_per_keyframe: int) -> np.ndarray:
 def preintegrate(params: gtsam.PreintegrationParams, t_s: np.ndarray, acc_m_s2: np.ndarray,
                  gyr_rad_s: np.ndarray, i0: int, i1: int, bias: gtsam.imuBias.ConstantBias
                  ) -> gtsam.PreintegratedImuMeasurements:
-    """Preintegrate samples i0 … i1−1 (sensor frame specific force, m/s², and rate, rad/s).
-
-    Sample i is held over [t_i, t_{i+1}]; ``bias`` is the linearisation point of the bias.
-    """
+    """Preintegrate from sample i0 to sample i1 (sensor frame specific force, m/s², and rate, rad/s),
+    one :func:`interval_samples` value per sampling interval; ``bias`` is the linearisation point of
+    the bias."""
     pim = gtsam.PreintegratedImuMeasurements(params, bias)
-    dts = np.diff(t_s[i0:i1 + 1])
-    for i, dt in zip(range(i0, i1), dts, strict=True):
-        pim.integrateMeasurement(acc_m_s2[i], gyr_rad_s[i], float(dt))
+    for a, w, dt in zip(*interval_samples(t_s[i0:i1 + 1], acc_m_s2[i0:i1 + 1], gyr_rad_s[i0:i1 + 1]),
+                        strict=True):
+        pim.integrateMeasurement(a, w, float(dt))
     return pim
 
 
-def integrate_rotation(R0: np.ndarray, gyr_rad_s: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-    """Orientations (N, 3, 3) from R0 by integrating body rates (sample i held over [t_i, t_{i+1}])."""
-    from scipy.spatial.transform import Rotation
+def interval_samples(t_s: np.ndarray, acc_m_s2: np.ndarray, gyr_rad_s: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (specific force, rate, dt) held over each sampling interval [t_i, t_{i+1}]: (N−1, 3),
+    (N−1, 3), (N−1,) from N samples (sensor frame, m/s², rad/s, s).
 
-    n = len(t_s)
-    dts = np.diff(t_s)
-    steps = Rotation.from_rotvec(gyr_rad_s[:-1] * dts[:, None]).as_matrix()
-    out = np.empty((n, 3, 3))
-    out[0] = R0
-    for i in range(1, n):
-        out[i] = out[i - 1] @ steps[i - 1]
-    return out
+    A sample is the instantaneous value at its own time. GTSAM's integrateMeasurement holds the
+    value it is given over the interval and rotates the specific force with the orientation at the
+    interval's start. Handing it sample i itself integrates the signal half a sample late (2.5 ms at
+    200 Hz: the keyframe-to-keyframe rotations then lag the gyro-integrated orientations by about
+    dt/2 · Δω, several times the preintegration's own rotation sigma in gait). So the rate is the
+    mean of the interval's two end samples, and the specific force is their mean carried back from
+    the interval's midpoint to its start by half the interval's rotation (midpoint rule for both).
+    """
+    acc = np.asarray(acc_m_s2, dtype=float)
+    gyr = np.asarray(gyr_rad_s, dtype=float)
+    dt = np.diff(np.asarray(t_s, dtype=float))
+    w = 0.5 * (gyr[:-1] + gyr[1:])
+    a = Rotation.from_rotvec(w * (0.5 * dt)[:, None]).apply(0.5 * (acc[:-1] + acc[1:]))
+    return a, w, dt

@@ -86,6 +86,7 @@ from kinestream.estimator.bodymodel import (
     chain_positions,
     used_axes,
 )
+from kinestream.estimator.keyframes import interval_samples
 from kinestream.estimator.noise import diag, iso, preintegration_params
 from kinestream.estimator.solve import (
     PELVIS_LINE_TOL_DEG,
@@ -1448,15 +1449,16 @@ class StreamingEstimator:
         i0 = len(steps) - 1 - (idx - prev.step_index)
         seg_steps = steps[i0:]
         tt = np.array([s.t_s for s in seg_steps])
-        dts = np.diff(tt)
+        acc = np.stack([s.acc for s in seg_steps])  # (n, 7, 3)
+        gyr = np.stack([s.gyr for s in seg_steps])
         gaps = {seg for s in seg_steps for seg in s.missing}
         for i, seg in enumerate(SEGMENTS):
             if seg in gaps or seg not in prev.present:
                 continue
             b = gtsam.imuBias.ConstantBias(self._acc_bias[i], self._bias[i])
             pim = gtsam.PreintegratedImuMeasurements(self._pparams, b)
-            for s, dt in zip(seg_steps[:-1], dts, strict=True):
-                pim.integrateMeasurement(s.acc[i], s.gyr[i], float(dt))
+            for a, w, dt in zip(*interval_samples(tt, acc[:, i], gyr[:, i]), strict=True):
+                pim.integrateMeasurement(a, w, float(dt))
             add_imu_factor(graph, seg, prev.k, pim)
 
     def _align_heading(self, R0: np.ndarray, seg: str, present: frozenset[str]) -> None:
