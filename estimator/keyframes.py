@@ -46,7 +46,8 @@ def interval_samples(t_s: np.ndarray, acc_m_s2: np.ndarray, gyr_rad_s: np.ndarra
     200 Hz: the keyframe-to-keyframe rotations then lag the gyro-integrated orientations by about
     dt/2 · Δω, several times the preintegration's own rotation sigma in gait). So the rate is the
     mean of the interval's two end samples, and the specific force is their mean carried back from
-    the interval's midpoint to its start by half the interval's rotation (midpoint rule for both).
+    the interval's midpoint to its start by half the interval's rotation (midpoint rule for both;
+    the fusion filter's default, ``FusionParams.gyr_midpoint``, treats the gyroscope the same way).
     """
     acc = np.asarray(acc_m_s2, dtype=float)
     gyr = np.asarray(gyr_rad_s, dtype=float)
