@@ -154,7 +154,9 @@ def conventions_description() -> dict:
         "segment_frames": {
             "pelvis": "origin mid hip centres; x to right hip centre, y anterior, z superior",
             "thigh": "origin hip centre; x right, y anterior, z knee->hip",
-            "shank": "origin knee centre; x right, y anterior, z ankle->knee",
+            "shank": "origin knee centre; x right, y anterior, z ankle->knee (x along the knee axis for "
+                     "the knee angles, along the ankle axis for the ankle angles: ISB ankle, "
+                     "Grood-Suntay knee)",
             "foot": "origin ankle centre; x right, y toward toes, z up at neutral",
         },
         "missing": "NaN (empty in CSV), never 0",
