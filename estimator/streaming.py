@@ -489,7 +489,6 @@ def _foot_frames(R: dict[str, np.ndarray], M: dict[str, np.ndarray]) -> dict[str
             for s in ("r", "l")}
 
 
-
 # ------------------------------------------------------------------------------------ the estimator
 @dataclass
 class _Keyframe:
