@@ -86,7 +86,7 @@ from kinestream.estimator.bodymodel import (
     chain_positions,
     used_axes,
 )
-from kinestream.estimator.keyframes import interval_samples
+from kinestream.estimator.keyframes import preintegrate
 from kinestream.estimator.noise import diag, iso, preintegration_params
 from kinestream.estimator.solve import (
     PELVIS_LINE_TOL_DEG,
@@ -1455,10 +1455,8 @@ class StreamingEstimator:
             if seg in gaps or seg not in prev.present:
                 continue
             b = gtsam.imuBias.ConstantBias(self._acc_bias[i], self._bias[i])
-            pim = gtsam.PreintegratedImuMeasurements(self._pparams, b)
-            for a, w, dt in zip(*interval_samples(tt, acc[:, i], gyr[:, i]), strict=True):
-                pim.integrateMeasurement(a, w, float(dt))
-            add_imu_factor(graph, seg, prev.k, pim)
+            add_imu_factor(graph, seg, prev.k, preintegrate(self._pparams, tt, acc[:, i], gyr[:, i], 0,
+                                                            len(tt) - 1, b))
 
     def _align_heading(self, R0: np.ndarray, seg: str, present: frozenset[str]) -> None:
         """Initial guess of a segment whose data return: turn it about nav z so that its hinge axis
