@@ -32,7 +32,7 @@ from kinestream.conventions import SEGMENTS
 from kinestream.errors import CalibrationError
 from kinestream.estimator import frames
 from kinestream.estimator import keys as K
-from kinestream.estimator.solve import Statics
+from kinestream.estimator.statics import Statics
 
 log = logging.getLogger(__name__)
 

@@ -16,8 +16,8 @@ x, y, z axes written in IMU coordinates), so the anatomical frame in nav is ``R_
   adduction and rotation), and the ankle's proximal frame turns dorsiflexion into inversion and
   rotation in proportion to its error. Without an ankle axis (ankle hinge off) the knee's is used.
 * foot: no standing pose is needed: the foot frame is the ankle's shank frame carried by the *mean*
-  relative shank→foot orientation of the recording, so the ankle angles are measured from the mean
-  foot pose (offsets are removed; relative angles keep their axes).
+  relative shank→foot orientation while the foot moves (:func:`foot_frame`), so the ankle angles are
+  measured from the mean foot pose of the gait (offsets are removed; relative angles keep their axes).
 
 Angles: :func:`kinestream.conventions.all_joint_angles_deg` (conventions.md signs and names).
 """
@@ -73,9 +73,28 @@ def mean_up(acc_m_s2: np.ndarray) -> np.ndarray:
     return _unit(np.mean(a[ok] / n[ok], axis=0))
 
 
-def foot_frame(R_shank: np.ndarray, M_shank: np.ndarray, R_foot: np.ndarray) -> np.ndarray:
-    """Foot M: the shank anatomical frame carried into the foot IMU at the mean relative pose."""
+#: The foot frame's mean pose is taken over the samples where the foot IMU turns faster than this,
+#: rad/s (walking: about 90 % of the gait cycle), when at least :data:`FOOT_MOVING_MIN_FRACTION` of
+#: the span does; otherwise over all samples.
+FOOT_MOVING_RATE_RAD_S = 1.0
+FOOT_MOVING_MIN_FRACTION = 0.1
+
+
+def foot_frame(R_shank: np.ndarray, M_shank: np.ndarray, R_foot: np.ndarray, dt_s: float) -> np.ndarray:
+    """Foot M: the shank anatomical frame carried into the foot IMU at the mean relative pose of the
+    samples where the foot moves.
+
+    ``R_shank``, ``R_foot``: (N, 3, 3) IMU→nav at sample spacing ``dt_s`` (s); ``M_shank``: the
+    ankle's shank frame. Standing and sitting are left out of the mean because how much of a span
+    they fill changes its mean ankle pose: over all samples, a simulated 10-minute home walk's
+    dorsiflexion zero moved by 2° between the 30 s windows with and without a sit.
+    """
     rel = np.swapaxes(R_foot, 1, 2) @ R_shank
+    step = np.einsum("nji,nji->n", R_foot[:-1], R_foot[1:])  # trace(R_n^T R_n+1) = 1 + 2 cos(angle)
+    rate = np.arccos(np.clip((step - 1.0) / 2.0, -1.0, 1.0)) / dt_s
+    moving = np.append(rate, rate[-1:]) > FOOT_MOVING_RATE_RAD_S  # the last sample: its last interval's
+    if moving.mean() >= FOOT_MOVING_MIN_FRACTION:
+        rel = rel[moving]
     return mean_rotation(rel) @ M_shank
 
 

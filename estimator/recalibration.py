@@ -511,7 +511,8 @@ def identify(buf: StepBuffer, exclude: frozenset[str] = frozenset()) -> Identifi
     for s in ("r", "l"):
         if f"shank_{s}" in absent_f or f"foot_{s}" in absent_f:
             continue
-        foot[f"foot_{s}"] = frames.foot_frame(bi.R[f"shank_{s}"], frames.ankle_shank(M, s), bi.R[f"foot_{s}"])
+        foot[f"foot_{s}"] = frames.foot_frame(bi.R[f"shank_{s}"], frames.ankle_shank(M, s), bi.R[f"foot_{s}"],
+                                              1.0 / buf.rate_hz)
     R_end = np.stack([bi.R[seg][-1] for seg in SEGMENTS])
     return Identified({k: np.asarray(v, float) for k, v in bi.vectors.items()},
                       {k: np.asarray(v, float) for k, v in bi.axes.items()}, up, foot, R_end,

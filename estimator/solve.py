@@ -37,6 +37,8 @@ from kinestream.estimator.bodymodel import (
     build_window,
     used_axes,
 )
+from kinestream.estimator.consensus import consensus_statics, departs
+from kinestream.estimator.statics import Statics
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +64,11 @@ class SolveOptions:
         max_restarts: cap on drift restarts per window.
         lambda_floor: lower bound of the LM damping (LM starts at max(1e-3, floor)).
         lm_verbosity: GTSAM LM verbosity ("SILENT", "SUMMARY", ...; debugging only, prints to stdout).
+        consensus_vector_m / consensus_axis_deg: self-calibrated, a window whose IMU→joint vectors
+            (m) or knee and ankle axes (deg) are further than this from the median of all windows'
+            is solved again with priors on that median (:mod:`~kinestream.estimator.consensus`;
+            windows that agree differ by at most 5 mm and 1°, those that did not by 3-5 cm and 5°).
+        consensus_min_windows: fewest windows for which a median means anything.
     """
 
     window_s: float = 30.0
@@ -73,25 +80,9 @@ class SolveOptions:
     max_restarts: int = 2
     lm_verbosity: str = "SILENT"
     lambda_floor: float = 1e-3
-
-
-@dataclass
-class Statics:
-    """Static model variables (IMU frames): vectors (m), unit axes, pelvis up, gyro/accel biases."""
-
-    vectors: dict[str, np.ndarray]
-    axes: dict[str, np.ndarray]
-    pelvis_up: np.ndarray
-    gyr_bias: dict[str, np.ndarray] = field(default_factory=dict)
-    acc_bias: dict[str, np.ndarray] = field(default_factory=dict)
-    #: right direction of the pelvis in its IMU frame when the hip centres were not observable (the
-    #: hips moved ~1-DOF): the shared pelvis hip axis (without a hip hinge, the knee axes' mean);
-    #: None = use the hip-centre line (Eq. 2).
-    pelvis_right: np.ndarray | None = None
-
-    def frames(self) -> dict[str, np.ndarray]:
-        """Anatomical M of pelvis, thighs and shanks (see :func:`frames.static_frames`)."""
-        return frames.static_frames(self.vectors, self.axes, self.pelvis_up, self.pelvis_right)
+    consensus_vector_m: float = 0.02
+    consensus_axis_deg: float = 3.0
+    consensus_min_windows: int = 3
 
 
 @dataclass
@@ -361,18 +352,14 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
 
 def window_frames(res: WindowResult, foot: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Anatomical M of all segments for a solved window; foot frames from the window's mean ankle
-    pose unless ``foot`` (segment -> M, e.g. from the first window) is given."""
+    pose while the feet move (:func:`frames.foot_frame`) unless ``foot`` (segment -> M) is given."""
     M = res.statics.frames()
+    dt = float(np.median(np.diff(res.t_s)))
     for s in ("r", "l"):
         f = f"foot_{s}"
         M[f] = foot[f] if foot and f in foot else frames.foot_frame(res.R[f"shank_{s}"],
-                                                                     frames.ankle_shank(M, s), res.R[f])
+                                                                     frames.ankle_shank(M, s), res.R[f], dt)
     return M
-
-
-def angles_for_window(res: WindowResult, foot: dict[str, np.ndarray] | None = None) -> np.ndarray:
-    """(N, 18) degrees for a solved window (see :func:`window_frames`)."""
-    return frames.joint_angles_deg(res.R, window_frames(res, foot))
 
 
 def window_slices(n: int, rate_hz: float, window_s: float) -> list[slice]:
@@ -399,23 +386,48 @@ def window_data(t, acc, gyr, bias_g, sl: slice) -> WindowData:
 
 
 def solve_arrays(t, acc, gyr, priors: StaticPriors | None, known: Statics | None, opts: SolveOptions,
-                 progress: Callable[[int, int], None] | None = None) -> SolveResult:
-    """Solve a whole recording given on the common grid."""
+                 progress: Callable[[int, int], None] | None = None, consensus: bool = False) -> SolveResult:
+    """Solve a whole recording given on the common grid.
+
+    ``consensus`` (a self-calibration): afterwards, the windows whose statics depart from the
+    median of all windows' are solved again with calibration-strength priors on that median
+    (:mod:`~kinestream.estimator.consensus`), so that every window measures its angles in the
+    same anatomical frames.
+    """
     R_f, bg = fuse(t, acc, gyr)
     rate = 1.0 / float(np.median(np.diff(t)))
-    out = np.full((len(t), 18), np.nan)
-    results: list[WindowResult] = []
-    # frames per window (from that window's statics): measured on s01-treadmill, keeping the first
-    # window's frames for all windows raised the knee flexion error (1.20 -> 1.47 deg)
     slices = window_slices(len(t), rate, opts.window_s)
-    for i, sl in enumerate(slices):
-        data = window_data(t, acc, gyr, bg, sl)
-        carry = results[-1].statics if results else None
-        res = solve_window(data, {s: R_f[s][sl] for s in SEGMENTS}, priors, opts, known, carry)
-        out[sl] = angles_for_window(res)
-        results.append(res)
+
+    def solve(i: int, priors_i: StaticPriors | None, known_i: Statics | None,
+              carry: Statics | None) -> WindowResult:
+        sl = slices[i]
+        return solve_window(window_data(t, acc, gyr, bg, sl), {s: R_f[s][sl] for s in SEGMENTS}, priors_i,
+                            opts, known_i, carry)
+
+    results: list[WindowResult] = []
+    for i in range(len(slices)):
+        results.append(solve(i, priors, known, results[-1].statics if results else None))
         if progress is not None:
             progress(i + 1, len(slices))
+    if consensus and len(results) >= opts.consensus_min_windows:
+        agreed = consensus_statics([r.statics for r in results])
+        redo = [i for i, r in enumerate(results)
+                if departs(r.statics, agreed, opts.consensus_vector_m, opts.consensus_axis_deg)]
+        if redo:
+            log.info("self-calibration: %d of %d windows departed from the windows' consensus statics; "
+                     "solving them again on it", len(redo), len(results))
+        tight = priors_from_statics(agreed, opts.model)
+        for j, i in enumerate(redo):
+            results[i] = solve(i, tight, agreed, results[i - 1].statics if i else None)
+            if progress is not None:
+                progress(len(slices) + j + 1, len(slices) + len(redo))
+    # frames per window (from that window's statics): measured on s01-treadmill, keeping the first
+    # window's frames for all windows raised the knee flexion error (1.20 -> 1.47 deg); the foot
+    # frames follow the window's ankle frames too (a simulated 10-minute home walk, self-calibrated:
+    # with the first window's foot frames for all windows, ankle rotation 0.89 -> 1.13 deg)
+    out = np.full((len(t), 18), np.nan)
+    for sl, res in zip(slices, results, strict=True):
+        out[sl] = frames.joint_angles_deg(res.R, window_frames(res))
     return SolveResult(t, out, results)
 
 
@@ -450,7 +462,7 @@ def priors_from_statics(st: Statics, opts: ModelOptions, vector_sigma: float | N
 
 
 __all__ = ["SolveOptions", "Statics", "WindowResult", "SolveResult", "common_grid", "fuse", "solve_window",
-           "solve_arrays", "angles_for_window", "priors_from_statics", "window_slices", "replace"]
+           "solve_arrays", "window_frames", "priors_from_statics", "window_slices", "replace"]
 
 
 def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | None = None,
@@ -461,7 +473,9 @@ def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | N
     statics and gets priors on them (tight on every located vector: paper augmentation 1 extended to
     the knee and ankle vectors, see :func:`priors_from_statics`).
     Without one, the first window is solved with data-driven priors and its statics then play the
-    calibration's role for all windows (self-calibration).
+    calibration's role for all windows (self-calibration); the windows that depart from the median
+    of all windows' statics are then solved again on that median (``consensus`` of
+    :func:`solve_arrays`).
     """
     opts = opts or SolveOptions()
     if calibration is None:
@@ -478,4 +492,4 @@ def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | N
     else:
         known = calibration.statics
         priors = priors_from_statics(known, opts.model)
-    return solve_arrays(t, acc, gyr, priors, known, opts, progress)
+    return solve_arrays(t, acc, gyr, priors, known, opts, progress, consensus=calibration is None)

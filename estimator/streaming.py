@@ -483,9 +483,10 @@ def _knee_fits(j: init.JointInit | None) -> bool:
     return j is None or not j.axis_ratio > KNEE_HINGE_MAX_RATIO
 
 
-def _foot_frames(R: dict[str, np.ndarray], M: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Both feet's anatomical frames from warm-up orientations R and the shank frames in M."""
-    return {f"foot_{s}": frames.foot_frame(R[f"shank_{s}"], frames.ankle_shank(M, s), R[f"foot_{s}"])
+def _foot_frames(R: dict[str, np.ndarray], M: dict[str, np.ndarray], dt_s: float) -> dict[str, np.ndarray]:
+    """Both feet's anatomical frames from warm-up orientations R (sample spacing ``dt_s``, s) and the
+    shank frames in M."""
+    return {f"foot_{s}": frames.foot_frame(R[f"shank_{s}"], frames.ankle_shank(M, s), R[f"foot_{s}"], dt_s)
             for s in ("r", "l")}
 
 
@@ -831,7 +832,7 @@ class StreamingEstimator:
                                     None if known is None else nz.bias_acc_sigma_calibrated)
         M = frames.static_frames(self._statics.vectors, self._statics.axes, pelvis_up)
         if self._foot_M is None:
-            self._foot_M = _foot_frames(bi.R, M)
+            self._foot_M = _foot_frames(bi.R, M, 1.0 / rate)
         # heading offsets of the fused orientations at the first warm-up step: initial corrections
         D0 = np.stack([bi.R[seg][0] @ Rf[seg][0].T for seg in SEGMENTS])
         self._D_live = np.stack([bi.R[seg][-1] @ Rf[seg][-1].T for seg in SEGMENTS])
@@ -864,7 +865,7 @@ class StreamingEstimator:
             # checks (same method, same biases; the batch refinement would differ from them by its
             # own method's bias)
             foot_alg = _foot_frames(algebraic.R, frames.static_frames(algebraic.vectors, algebraic.axes,
-                                                                      pelvis_up))
+                                                                      pelvis_up), 1.0 / rate)
             self._ref_ident = recal.Identified(
                 {n: np.asarray(v, float) for n, v in algebraic.vectors.items()},
                 {n: np.asarray(v, float) for n, v in algebraic.axes.items()}, np.asarray(pelvis_up, float),
@@ -967,7 +968,8 @@ class StreamingEstimator:
             M[sh] = frames.frame_long_axis_master(R_st @ M[th][:, 0],
                                                   v[f"shank_{s}>knee_{s}"] - v[f"shank_{s}>ankle_{s}"])
             M[_ANKLE_ROW[s]] = M[sh]
-            M[ft] = frames.foot_frame(bi.R[f"shank_{s}"], M[_ANKLE_ROW[s]], bi.R[f"foot_{s}"])
+            M[ft] = frames.foot_frame(bi.R[f"shank_{s}"], M[_ANKLE_ROW[s]], bi.R[f"foot_{s}"],
+                                      1.0 / self.rate_hz)
         return M
 
     def _publishable(self, t_s: float, angles: np.ndarray, std: np.ndarray, missing: tuple[str, ...],

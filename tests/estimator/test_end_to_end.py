@@ -151,3 +151,21 @@ def test_self_calibrated_home_walk_keeps_one_pelvis_frame():
     errs = angle_errors(res.t_s, res.angles_deg, sim.truth.t_s, sim.truth.angles_deg, (1.0, 39.0))
     assert _rel(errs, "hip_rotation") < 2.0
     assert _rel(errs, "hip_adduction") < 1.5
+
+
+def test_self_calibrated_windows_agree_on_one_set_of_statics(caplog):
+    """Self-calibrated, one window of this home walk moves its right knee centre 2.2 cm from where
+    the others put it (hip flexion 1.49, knee flexion 0.85 relative RMSE); solved again on the
+    windows' consensus, it measures in the same frames as the others (1.24, 0.73)."""
+    from kinestream.sim import simulate
+    from kinestream.sim.recording import to_recording
+
+    sim = simulate("home", 60.0, seed=2)
+    t, acc, gyr = solve.common_grid(to_recording(sim))
+    opts = solve.SolveOptions(window_s=15.0, max_restarts=1)
+    with caplog.at_level("INFO", logger="kinestream.estimator.solve"):
+        res = solve.solve_recording_arrays(t, acc, gyr, None, opts)
+    assert "1 of 4 windows departed" in caplog.text
+    errs = angle_errors(res.t_s, res.angles_deg, sim.truth.t_s, sim.truth.angles_deg, (1.0, 59.0))
+    assert _rel(errs, "hip_flexion") < 1.4
+    assert _rel(errs, "knee_flexion") < 0.8

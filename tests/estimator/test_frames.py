@@ -103,9 +103,25 @@ def test_mean_rotation_and_foot_frame():
     C = Rotation.random(random_state=rng).as_matrix()
     R_ft = R_sh @ rel @ C
     M_sh = Rotation.random(random_state=rng).as_matrix()
-    M_ft = frames.foot_frame(R_sh, M_sh, R_ft)
+    M_ft = frames.foot_frame(R_sh, M_sh, R_ft, 0.01)
     mean_rel = frames.mean_rotation(np.swapaxes(R_sh @ M_sh, 1, 2) @ (R_ft @ M_ft))
     np.testing.assert_allclose(mean_rel, np.eye(3), atol=2e-3)
+
+
+def test_foot_frame_is_the_mean_pose_while_the_foot_moves():
+    # a foot that swings (2 rad/s) about a mean pose, then stands still for as long, dorsiflexed by
+    # 10 deg: the still part does not move the frame (over all samples its zero would move ~5 deg)
+    dt, n = 0.01, 400
+    t = np.arange(n) * dt
+    swing = 0.2 * np.sin(10.0 * t)  # rad, peak rate 2 rad/s
+    ankle = np.where(t < 2.0, swing, np.radians(10.0))
+    R_sh = np.broadcast_to(np.eye(3), (n, 3, 3))
+    R_ft = Rotation.from_rotvec(np.outer(ankle, [1.0, 0.0, 0.0])).as_matrix()
+    M_ft = frames.foot_frame(R_sh, np.eye(3), R_ft, dt)
+    assert Rotation.from_matrix(M_ft).magnitude() < np.radians(0.3)
+    # a foot that never moves: the mean over all samples
+    still = np.broadcast_to(Rotation.from_rotvec([0.1, 0.0, 0.0]).as_matrix(), (n, 3, 3))
+    np.testing.assert_allclose(frames.foot_frame(R_sh, np.eye(3), still, dt), still[0].T, atol=1e-9)
 
 
 def test_mean_up_from_specific_force():

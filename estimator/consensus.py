@@ -1,0 +1,58 @@
+"""The statics most windows of a self-calibrated recording agree on.
+
+Self-calibrated, every window of the offline solve re-estimates the IMU→joint vectors and the knee
+and ankle axes under loose priors (the recording is all the calibration there is), and some windows'
+data pull them to a different solution. Measured on a simulated 10-minute home walk (seed 11): in 5
+of 20 windows, the first included, the right knee centre slid 3.6 cm along the knee axis in both
+the thigh and the shank IMU frames and the knee axis turned 5°; the thigh long axis then tilted by
+4-7° and those windows' hip flexion offset by 4°, hip adduction by 3° and knee flexion by 2°
+against the other 15 (whose vectors agree within 5 mm, and with the simulator's to 1 cm). Relative
+RMSE, which spans the recording, counts those jumps as error.
+
+:func:`consensus_statics` takes the component-wise median of the windows' statics (robust while
+fewer than half the windows depart); :func:`departs` says which windows to solve again with priors
+on it (:func:`kinestream.estimator.solve.solve_recording_arrays`). Hip axes are left out: each
+window identifies its own gait hip axis by design (see :func:`~kinestream.estimator.solve.solve_window`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kinestream.estimator.statics import Statics
+
+
+def _median_direction(vs: list[np.ndarray]) -> np.ndarray:
+    """Unit component-wise median of unit vectors (signs aligned with the first)."""
+    ref = np.asarray(vs[0], float)
+    m = np.median([np.asarray(v, float) * (1.0 if np.dot(v, ref) >= 0 else -1.0) for v in vs], axis=0)
+    return m / np.linalg.norm(m)
+
+
+def consensus_statics(statics: list[Statics]) -> Statics:
+    """Component-wise median of the windows' vectors (m) and biases; unit median of their axes.
+
+    Pelvis up comes from the first window (a self-calibration holds it for all of them); the pelvis
+    right axis, when the windows have one, is the median direction of theirs.
+    """
+    first = statics[0]
+
+    def median(get, names):
+        return {n: np.median([np.asarray(get(s)[n], float) for s in statics], axis=0) for n in names}
+
+    axes = {n: _median_direction([s.axes[n] for s in statics]) for n in first.axes}
+    right = (None if first.pelvis_right is None
+             else _median_direction([s.pelvis_right for s in statics if s.pelvis_right is not None]))
+    return Statics(median(lambda s: s.vectors, first.vectors), axes, np.asarray(first.pelvis_up, float),
+                   median(lambda s: s.gyr_bias, first.gyr_bias), median(lambda s: s.acc_bias, first.acc_bias),
+                   right)
+
+
+def departs(st: Statics, ref: Statics, max_vector_m: float, max_axis_deg: float) -> bool:
+    """Whether any IMU→joint vector of ``st`` is more than ``max_vector_m`` from ``ref``'s, or any
+    knee or ankle axis more than ``max_axis_deg`` (hip axes are per window by design)."""
+    if any(np.linalg.norm(np.asarray(v) - ref.vectors[n]) > max_vector_m for n, v in st.vectors.items()):
+        return True
+    cos = np.cos(np.radians(max_axis_deg))
+    return any(abs(float(np.dot(a, ref.axes[n]))) < cos
+               for n, a in st.axes.items() if not n.startswith("hip"))
