@@ -10,9 +10,10 @@ against the other 15 (whose vectors agree within 5 mm, and with the simulator's 
 RMSE, which spans the recording, counts those jumps as error.
 
 :func:`consensus_statics` takes the component-wise median of the windows' statics (robust while
-fewer than half the windows depart); :func:`departs` says which windows to solve again with priors
-on it (:func:`kinestream.estimator.solve.solve_recording_arrays`). Hip axes are left out: each
-window identifies its own gait hip axis by design (see :func:`~kinestream.estimator.solve.solve_window`).
+fewer than half the windows depart), and :func:`kinestream.estimator.solve.solve_arrays` then
+solves every window on it as on a calibration. Hip axes are included only as the median's
+starting point: each window identifies its own gait hip axis by design (see
+:func:`~kinestream.estimator.solve.solve_window`).
 """
 
 from __future__ import annotations
@@ -46,13 +47,3 @@ def consensus_statics(statics: list[Statics]) -> Statics:
     return Statics(median(lambda s: s.vectors, first.vectors), axes, np.asarray(first.pelvis_up, float),
                    median(lambda s: s.gyr_bias, first.gyr_bias), median(lambda s: s.acc_bias, first.acc_bias),
                    right)
-
-
-def departs(st: Statics, ref: Statics, max_vector_m: float, max_axis_deg: float) -> bool:
-    """Whether any IMU→joint vector of ``st`` is more than ``max_vector_m`` from ``ref``'s, or any
-    knee or ankle axis more than ``max_axis_deg`` (hip axes are per window by design)."""
-    if any(np.linalg.norm(np.asarray(v) - ref.vectors[n]) > max_vector_m for n, v in st.vectors.items()):
-        return True
-    cos = np.cos(np.radians(max_axis_deg))
-    return any(abs(float(np.dot(a, ref.axes[n]))) < cos
-               for n, a in st.axes.items() if not n.startswith("hip"))

@@ -37,7 +37,7 @@ from kinestream.estimator.bodymodel import (
     build_window,
     used_axes,
 )
-from kinestream.estimator.consensus import consensus_statics, departs
+from kinestream.estimator.consensus import consensus_statics
 from kinestream.estimator.statics import Statics
 
 log = logging.getLogger(__name__)
@@ -64,11 +64,12 @@ class SolveOptions:
         max_restarts: cap on drift restarts per window.
         lambda_floor: lower bound of the LM damping (LM starts at max(1e-3, floor)).
         lm_verbosity: GTSAM LM verbosity ("SILENT", "SUMMARY", ...; debugging only, prints to stdout).
-        consensus_vector_m / consensus_axis_deg: self-calibrated, a window whose IMU→joint vectors
-            (m) or knee and ankle axes (deg) are further than this from the median of all windows'
-            is solved again with priors on that median (:mod:`~kinestream.estimator.consensus`;
-            windows that agree differ by at most 5 mm and 1°, those that did not by 3-5 cm and 5°).
-        consensus_min_windows: fewest windows for which a median means anything.
+        consensus_windows: self-calibrated, the statics that calibrate every window are the
+            median over this many windows spread over the recording (all of a shorter one; see
+            :mod:`~kinestream.estimator.consensus`): the survey costs at most this many extra window
+            solves.
+        consensus_min_windows: fewest windows for which a median means anything (fewer: the first
+            window's self-calibration stands, with its loose priors).
     """
 
     window_s: float = 30.0
@@ -80,8 +81,7 @@ class SolveOptions:
     max_restarts: int = 2
     lm_verbosity: str = "SILENT"
     lambda_floor: float = 1e-3
-    consensus_vector_m: float = 0.02
-    consensus_axis_deg: float = 3.0
+    consensus_windows: int = 15
     consensus_min_windows: int = 3
 
 
@@ -385,14 +385,20 @@ def window_data(t, acc, gyr, bias_g, sl: slice) -> WindowData:
                       dict(bias_g))
 
 
+def survey_windows(n: int, most: int) -> list[int]:
+    """Indices of at most ``most`` of ``n`` windows, spread evenly from the first to the last."""
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(n, most))})
+
+
 def solve_arrays(t, acc, gyr, priors: StaticPriors | None, known: Statics | None, opts: SolveOptions,
                  progress: Callable[[int, int], None] | None = None, consensus: bool = False) -> SolveResult:
     """Solve a whole recording given on the common grid.
 
-    ``consensus`` (a self-calibration): afterwards, the windows whose statics depart from the
-    median of all windows' are solved again with calibration-strength priors on that median
-    (:mod:`~kinestream.estimator.consensus`), so that every window measures its angles in the
-    same anatomical frames.
+    ``consensus`` (a self-calibration; ``priors`` and ``known`` the first window's): a survey of
+    windows spread over the recording (:func:`survey_windows`, ``SolveOptions.consensus_windows``)
+    is solved first; the median of their statics (:func:`consensus.consensus_statics`) then serves
+    as the calibration of every window, with calibration-strength priors, so that every window
+    measures its angles in the same anatomical frames.
     """
     R_f, bg = fuse(t, acc, gyr)
     rate = 1.0 / float(np.median(np.diff(t)))
@@ -404,23 +410,24 @@ def solve_arrays(t, acc, gyr, priors: StaticPriors | None, known: Statics | None
         return solve_window(window_data(t, acc, gyr, bg, sl), {s: R_f[s][sl] for s in SEGMENTS}, priors_i,
                             opts, known_i, carry)
 
+    survey = survey_windows(len(slices), opts.consensus_windows) if (
+        consensus and len(slices) >= opts.consensus_min_windows) else []
+    total = len(survey) + len(slices)
+    surveyed: list[WindowResult] = []
+    for i in survey:
+        surveyed.append(solve(i, priors, known, surveyed[-1].statics if surveyed else None))
+        if progress is not None:
+            progress(len(surveyed), total)
+    if surveyed:
+        known = consensus_statics([r.statics for r in surveyed])
+        priors = priors_from_statics(known, opts.model)
+        log.info("self-calibration: the median statics of %d windows calibrate all %d", len(surveyed),
+                 len(slices))
     results: list[WindowResult] = []
     for i in range(len(slices)):
         results.append(solve(i, priors, known, results[-1].statics if results else None))
         if progress is not None:
-            progress(i + 1, len(slices))
-    if consensus and len(results) >= opts.consensus_min_windows:
-        agreed = consensus_statics([r.statics for r in results])
-        redo = [i for i, r in enumerate(results)
-                if departs(r.statics, agreed, opts.consensus_vector_m, opts.consensus_axis_deg)]
-        if redo:
-            log.info("self-calibration: %d of %d windows departed from the windows' consensus statics; "
-                     "solving them again on it", len(redo), len(results))
-        tight = priors_from_statics(agreed, opts.model)
-        for j, i in enumerate(redo):
-            results[i] = solve(i, tight, agreed, results[i - 1].statics if i else None)
-            if progress is not None:
-                progress(len(slices) + j + 1, len(slices) + len(redo))
+            progress(len(survey) + i + 1, total)
     # frames per window (from that window's statics): measured on s01-treadmill, keeping the first
     # window's frames for all windows raised the knee flexion error (1.20 -> 1.47 deg); the foot
     # frames follow the window's ankle frames too (a simulated 10-minute home walk, self-calibrated:
@@ -473,9 +480,8 @@ def solve_recording_arrays(t, acc, gyr, calibration=None, opts: SolveOptions | N
     statics and gets priors on them (tight on every located vector: paper augmentation 1 extended to
     the knee and ankle vectors, see :func:`priors_from_statics`).
     Without one, the first window is solved with data-driven priors and its statics then play the
-    calibration's role for all windows (self-calibration); the windows that depart from the median
-    of all windows' statics are then solved again on that median (``consensus`` of
-    :func:`solve_arrays`).
+    calibration's role in a survey of windows, whose median statics then calibrate all windows
+    (``consensus`` of :func:`solve_arrays`).
     """
     opts = opts or SolveOptions()
     if calibration is None:

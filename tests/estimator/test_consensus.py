@@ -1,9 +1,10 @@
-"""The windows' consensus statics: robust to a minority of departing windows, axis signs aligned."""
+"""The windows' consensus statics (robust to a minority of departing windows, axis signs aligned)
+and the survey of windows it is taken over."""
 
 import numpy as np
-import pytest
 
-from kinestream.estimator.consensus import consensus_statics, departs
+from kinestream.estimator.consensus import consensus_statics
+from kinestream.estimator.solve import survey_windows
 from kinestream.estimator.statics import Statics
 
 
@@ -31,19 +32,11 @@ def test_consensus_ignores_a_departing_minority_and_axis_signs():
     assert np.linalg.norm(agreed.vectors["thigh_r>knee_r"] - [0.2, 0.0, -0.1]) < 0.004
     assert abs(agreed.axes["knee_r@thigh_r"] @ [0.0, 1.0, 0.0]) > np.cos(np.radians(0.5))
     assert np.isclose(np.linalg.norm(agreed.axes["knee_r@thigh_r"]), 1.0)
-    assert [departs(w, agreed, 0.02, 3.0) for w in windows] == [False] * 4 + [True] * 2
+    np.testing.assert_allclose(agreed.acc_bias["thigh_r"], 0.01)
 
 
-@pytest.mark.parametrize("shift_m, turn_deg, expected", [(0.015, 0.0, False), (0.025, 0.0, True),
-                                                         (0.0, 2.5, False), (0.0, 3.5, True)])
-def test_departs_thresholds(shift_m, turn_deg, expected):
-    ref = _statics(rng=np.random.default_rng(1))
-    moved = _statics(shift_m, turn_deg, rng=np.random.default_rng(1))
-    assert departs(moved, ref, 0.02, 3.0) is expected
-
-
-def test_hip_axes_never_depart():
-    ref = _statics(rng=np.random.default_rng(2))
-    other = _statics(rng=np.random.default_rng(2))
-    other.axes["hip_r@thigh_r"] = -ref.axes["hip_r@thigh_r"] + 1.0  # a different gait hip axis
-    assert not departs(other, ref, 0.02, 3.0)
+def test_survey_spreads_over_the_recording():
+    assert survey_windows(4, 15) == [0, 1, 2, 3]
+    assert survey_windows(20, 5) == [0, 5, 10, 14, 19]
+    assert survey_windows(60, 15)[0] == 0 and survey_windows(60, 15)[-1] == 59
+    assert len(survey_windows(60, 15)) == 15

@@ -154,9 +154,10 @@ def test_self_calibrated_home_walk_keeps_one_pelvis_frame():
 
 
 def test_self_calibrated_windows_agree_on_one_set_of_statics(caplog):
-    """Self-calibrated, one window of this home walk moves its right knee centre 2.2 cm from where
-    the others put it (hip flexion 1.49, knee flexion 0.85 relative RMSE); solved again on the
-    windows' consensus, it measures in the same frames as the others (1.24, 0.73)."""
+    """Self-calibrated, the windows of this home walk each fit statics of their own under the first
+    window's loose priors, and a knee centre 2.2 cm from the others' shifts that window's hip and knee
+    flexion offsets (hip flexion 1.49, knee flexion 0.85 relative RMSE); calibrated by the windows'
+    median statics, every window measures in the same frames (0.48, 0.36)."""
     from kinestream.sim import simulate
     from kinestream.sim.recording import to_recording
 
@@ -165,7 +166,7 @@ def test_self_calibrated_windows_agree_on_one_set_of_statics(caplog):
     opts = solve.SolveOptions(window_s=15.0, max_restarts=1)
     with caplog.at_level("INFO", logger="kinestream.estimator.solve"):
         res = solve.solve_recording_arrays(t, acc, gyr, None, opts)
-    assert "1 of 4 windows departed" in caplog.text
+    assert "the median statics of 4 windows calibrate all 4" in caplog.text
     errs = angle_errors(res.t_s, res.angles_deg, sim.truth.t_s, sim.truth.angles_deg, (1.0, 59.0))
-    assert _rel(errs, "hip_flexion") < 1.4
-    assert _rel(errs, "knee_flexion") < 0.8
+    assert _rel(errs, "hip_flexion") < 0.9
+    assert _rel(errs, "knee_flexion") < 0.6
