@@ -50,6 +50,9 @@ def angle_errors(t_est: np.ndarray, est_deg: np.ndarray, t_ref: np.ndarray, ref_
         keep = (t_ref >= t_range[0]) & (t_ref <= t_range[1])
     out = []
     for i, col in enumerate(ANGLE_COLUMNS):
+        if not len(t_est):  # nothing estimated: nothing compared
+            out.append(AngleError(col, 0, np.nan, np.nan, np.nan))
+            continue
         a = _interp_nan(t_ref[keep], t_est, est_deg[:, i])
         b = ref_deg[keep, i]
         ok = np.isfinite(a) & np.isfinite(b)

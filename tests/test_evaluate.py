@@ -54,3 +54,16 @@ def test_cli_json(tmp_path):
     assert res.exit_code == 0, res.output
     doc = json.loads(res.output)
     assert doc["summary"][0]["abs_rmse_mean"] == pytest.approx(1.0, abs=1e-3)
+
+
+def test_cli_says_so_when_nothing_can_be_compared(tmp_path):
+    t, ref = _signals()
+    empty = write_angle_csv(tmp_path / "live.csv", t[:0], ref[:0])
+    b = write_angle_csv(tmp_path / "b.csv", t, ref)
+    assert all(e.n == 0 for e in angle_errors(t[:0], ref[:0], t, ref))
+    res = CliRunner().invoke(app, ["evaluate", str(empty), str(b)])
+    assert res.exit_code != 0
+    assert "0 rows" in str(res.exception) and "nothing to compare" in str(res.exception)
+    later = write_angle_csv(tmp_path / "later.csv", t + 100.0, ref)
+    res = CliRunner().invoke(app, ["evaluate", str(later), str(b)])
+    assert res.exit_code != 0 and "no time in common" in str(res.exception)

@@ -82,7 +82,8 @@ def register(app: typer.Typer) -> None:
         keyframe_samples: int = typer.Option(40, help="IMU samples preintegrated per keyframe."),
     ) -> None:
         """The paper's offline method: windowed LM with calibration priors and the hip I/E drift
-        heuristic. Without --calibration the model self-calibrates from the recording (warned).
+        heuristic. Without --calibration the model self-calibrates from the recording (warned):
+        from its first window, then from the median statics of up to 15 windows spread over it.
 
         Example: kinestream solve s01-treadmill/recording.kcap -c calib.json -o angles.csv
         """

@@ -33,6 +33,11 @@ def register(app: typer.Typer) -> None:
         inf = float("inf")
         t_range = (-inf if start is None else start, inf if end is None else end)
         errs = angle_errors(t_est, est, t_ref, ref, t_range)
+        if not any(e.n for e in errs):
+            raise RecordingError(
+                f"{angles} ({len(t_est)} rows) and {truth} ({len(t_ref)} rows) have no time in common with "
+                f"finite angles: nothing to compare (a run that ended before its live stream started "
+                f"writes a live file with no rows; check the files' time_s columns and --start/--end)")
         if as_json:
             typer.echo(json.dumps(errors_as_json(errs), indent=1))
         else:
