@@ -14,6 +14,7 @@ from kinestream.estimator import frames
 from kinestream.estimator.streaming import (
     _FRAME_ROWS,
     HipRotationAnchor,
+    StreamingEstimator,
     angles_deg,
     hip_rotation_factor,
     hip_rotation_rad,
@@ -139,6 +140,30 @@ def test_streaming_angles_match_the_offline_angles_with_the_ankle_shank_frames()
     changed = np.any(np.abs(angles_deg(R, M2) - angles_deg(R, M)) > 1e-6, axis=0)
     assert [c for c, ch in zip(ANGLE_COLUMNS, changed, strict=True) if ch] == [
         c for c in ANGLE_COLUMNS if c.startswith("ankle")]
+
+
+def test_foot_frames_follow_their_ankle_shank_frames():
+    """When the smoother refines an ankle's shank frame, the foot frame follows it: at the pose it
+    was made at, the ankle angles stay zero (held, they would take the shank frame's change)."""
+    rng = np.random.default_rng(8)
+    M_old = Rotation.random(len(_FRAME_ROWS), random_state=rng).as_matrix()
+    R = Rotation.random(7, random_state=rng).as_matrix()[None]  # one pose, IMU -> nav
+    sh, ft = SEGMENTS.index("shank_r"), SEGMENTS.index("foot_r")
+    ankle_row = _FRAME_ROWS.index(frames.ANKLE_SHANK["r"])
+    # the foot frame: the ankle's shank frame carried into the foot IMU at this pose
+    M_old[ft] = R[0, ft].T @ R[0, sh] @ M_old[ankle_row]
+    est = StreamingEstimator()
+    est._foot_M = {"foot_r": M_old[ft].copy()}
+    M_new = M_old.copy()
+    M_new[ankle_row] = Rotation.from_rotvec([0.02, -0.05, 0.04]).as_matrix() @ M_old[ankle_row]
+    est._M = M_new.copy()
+    est._carry_feet(M_old)
+    cols = [ANGLE_COLUMNS.index(f"ankle_{d}_r") for d in ("dorsiflexion", "inversion", "rotation")]
+    np.testing.assert_allclose(angles_deg(R, est._M)[0, cols], 0.0, atol=1e-9)
+    np.testing.assert_allclose(est.foot_frames["foot_r"], est._M[ft])
+    held = M_new.copy()
+    held[ft] = M_old[ft]
+    assert np.abs(angles_deg(R, held)[0, cols]).max() > 1.0
 
 
 def test_hip_rotation_matches_the_angle_table_and_the_factor_pulls_it():
