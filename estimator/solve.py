@@ -350,15 +350,14 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
                         converged)
 
 
-def window_frames(res: WindowResult, foot: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+def window_frames(res: WindowResult) -> dict[str, np.ndarray]:
     """Anatomical M of all segments for a solved window; foot frames from the window's mean ankle
-    pose while the feet move (:func:`frames.foot_frame`) unless ``foot`` (segment -> M) is given."""
+    pose while the feet move (:func:`frames.foot_frame`)."""
     M = res.statics.frames()
     dt = float(np.median(np.diff(res.t_s)))
     for s in ("r", "l"):
-        f = f"foot_{s}"
-        M[f] = foot[f] if foot and f in foot else frames.foot_frame(res.R[f"shank_{s}"],
-                                                                     frames.ankle_shank(M, s), res.R[f], dt)
+        M[f"foot_{s}"] = frames.foot_frame(res.R[f"shank_{s}"], frames.ankle_shank(M, s), res.R[f"foot_{s}"],
+                                           dt)
     return M
 
 
