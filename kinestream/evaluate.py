@@ -29,7 +29,10 @@ class AngleError:
 
 
 def _interp_nan(t_ref: np.ndarray, t: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Linear interpolation of y(t) at t_ref; NaN outside the range or next to NaN samples."""
+    """Linear interpolation of y(t) at t_ref; NaN outside the range or next to NaN samples (all NaN
+    when ``t`` is empty)."""
+    if not len(t):
+        return np.full(len(t_ref), np.nan)
     out = np.interp(t_ref, t, np.where(np.isfinite(y), y, 0.0), left=np.nan, right=np.nan)
     bad = np.interp(t_ref, t, (~np.isfinite(y)).astype(float), left=1.0, right=1.0)
     out[bad > 0] = np.nan
@@ -50,9 +53,6 @@ def angle_errors(t_est: np.ndarray, est_deg: np.ndarray, t_ref: np.ndarray, ref_
         keep = (t_ref >= t_range[0]) & (t_ref <= t_range[1])
     out = []
     for i, col in enumerate(ANGLE_COLUMNS):
-        if not len(t_est):  # nothing estimated: nothing compared
-            out.append(AngleError(col, 0, np.nan, np.nan, np.nan))
-            continue
         a = _interp_nan(t_ref[keep], t_est, est_deg[:, i])
         b = ref_deg[keep, i]
         ok = np.isfinite(a) & np.isfinite(b)
