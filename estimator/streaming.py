@@ -724,10 +724,9 @@ class StreamingEstimator:
             return None
         return {n: a for n, a in self.known.axes.items() if not n.startswith("hip")}
 
-    def _identify_warmup(self, data: _WarmupData) -> tuple[init.BodyInit, init.BodyInit, float]:
+    def _identify_warmup(self, data: _WarmupData) -> _WarmupFit:
         """Heading alignment and (self-calibration) identification of the warm-up buffer, then the
         batch LM refinement (``warmup_refine``) when every IMU streamed and the knees fit the model.
-        Returns (algebraic, refined, CPU seconds); without a refinement both are the algebraic one.
         Reads only options and known statics (it runs on a background thread)."""
         import time
 
@@ -737,8 +736,12 @@ class StreamingEstimator:
         bi = init.initialise(data.t, data.acc, data.gyr_c, data.Rf, data.rate, None if known is None
                              else known.vectors, axes_known, absent=data.absent)
         unfit = [k for k in ("knee_r", "knee_l") if not _knee_fits(bi.joints.get(k))]
+
+        def algebraic_only() -> _WarmupFit:
+            return _WarmupFit(bi, bi, {}, {}, time.thread_time() - c0)
+
         if not self.opts.warmup_refine or data.absent or unfit:
-            return bi, bi, time.thread_time() - c0
+            return algebraic_only()
         opts = SolveOptions(model=replace(self.opts.model,
                                           samples_per_keyframe=self._steps_per_keyframe(data.rate)))
         # the axes get the smoother's own prior (not the offline solve's tighter one for knee and
@@ -754,15 +757,16 @@ class StreamingEstimator:
             res = solve_window(window, data.Rf, priors, opts, known, initial=bi)
         except RuntimeError as exc:  # GTSAM's numerical failures; the algebraic identification stands
             log.warning("warm-up refinement failed (%s): streaming from the algebraic identification", exc)
-            return bi, bi, time.thread_time() - c0
+            return algebraic_only()
         if not res.converged:
             log.warning("warm-up refinement did not converge: streaming from the algebraic identification")
-            return bi, bi, time.thread_time() - c0
+            return algebraic_only()
         log.info("warm-up refined by batch LM over %.1f s: %d iterations, %.1f s CPU",
                  data.t[-1] - data.t[0], res.iterations, res.cpu_s)
         axes = {n: res.statics.axes[n] for n in bi.axes if n in res.statics.axes}
         refined = init.BodyInit(dict(res.R), dict(res.statics.vectors), axes, bi.joints)
-        return bi, refined, time.thread_time() - c0
+        return _WarmupFit(bi, refined, dict(res.statics.gyr_bias), dict(res.statics.acc_bias),
+                          time.thread_time() - c0)
 
     def _catch_up(self, n: int) -> list[JointAngles]:
         """Stream up to ``n`` buffered steps (the warm-up's first, with their heading offsets).
@@ -783,13 +787,12 @@ class StreamingEstimator:
                     self._warm_D = {}
         return out
 
-    def _start(self, warm: list[GridStep], data: _WarmupData,
-               identified: tuple[init.BodyInit, init.BodyInit, float]) -> list[JointAngles]:
-        """Statics, frames and heading corrections from the warm-up identification (algebraic,
-        refined); the warm-up steps are then streamed (caught up)."""
+    def _start(self, warm: list[GridStep], data: _WarmupData, fit: _WarmupFit) -> list[JointAngles]:
+        """Statics, frames and heading corrections from the warm-up identification; the warm-up steps
+        are then streamed (caught up)."""
         import time
 
-        algebraic, bi, identify_cpu_s = identified
+        algebraic, bi, identify_cpu_s = fit.algebraic, fit.refined, fit.cpu_s
 
         t0 = time.perf_counter()
         t, acc, gyr_c, Rf, bias, absent, rate = (data.t, data.acc, data.gyr_c, data.Rf, data.bias,
@@ -811,25 +814,33 @@ class StreamingEstimator:
         else:
             pelvis_up = frames.mean_up(acc["pelvis"])
         nz = self.opts.model.noise
-        if known is None:
-            vsig = {n: nz.vector_prior_sigma for n in bi.vectors}
-            asig = {n: nz.axis_prior_sigma for n in bi.axes}
-            self.state = CalibrationState.PROVISIONAL
-        else:
-            vsig = {n: nz.vector_prior_sigma_calibrated for n in bi.vectors}
-            asig = {n: nz.axis_prior_sigma_calibrated for n in bi.axes}
-            self.state = CalibrationState(self._known_state)
+        # Axes and accelerometer biases are held with a calibration file's sigmas when they come from
+        # one, and also when the batch LM refined a self-calibration over the warm-up: with the
+        # identification's loose sigmas the smoother re-learnt the axes from its first seconds (the
+        # first statics refresh of self-calibrated s01-treadmill turned the right knee axis in the
+        # thigh IMU by 9 deg: a 12 deg jump of hip adduction). The vectors of a self-calibration
+        # keep the loose sigma: a warm-up can place a knee centre centimetres along its axis, and
+        # held, that offset took 5 minutes instead of one to leave (docs/accuracy.md).
+        held = known is not None or fit.by_batch
+        vsig = {n: nz.vector_prior_sigma_calibrated if known is not None else nz.vector_prior_sigma
+                for n in bi.vectors}
+        asig = {n: nz.axis_prior_sigma_calibrated if held else nz.axis_prior_sigma for n in bi.axes}
+        self.state = CalibrationState.PROVISIONAL if known is None else CalibrationState(self._known_state)
         for i, seg in enumerate(SEGMENTS):
             self._bias[i] = bias[seg]
             if known is not None and seg in known.acc_bias:
                 self._acc_bias[i] = known.acc_bias[seg]
+            elif known is None and seg in fit.acc_bias:  # the biases the refinement's orientations fit
+                self._bias[i] = fit.gyr_bias[seg]
+                self._acc_bias[i] = fit.acc_bias[seg]
         self._statics = Statics({n: np.asarray(v, float) for n, v in bi.vectors.items()},
                                 {n: np.asarray(v, float) for n, v in bi.axes.items()}, pelvis_up,
-                                dict(bias), {s: self._acc_bias[i] for i, s in enumerate(SEGMENTS)})
-        # a calibration's accelerometer biases are held as in the offline solve (see
-        # NoiseParams.bias_acc_sigma_calibrated: a loose prior lets them absorb IMU tilt)
+                                {s: self._bias[i].copy() for i, s in enumerate(SEGMENTS)},
+                                {s: self._acc_bias[i] for i, s in enumerate(SEGMENTS)})
+        # held accelerometer biases as in the offline solve (see NoiseParams.bias_acc_sigma_calibrated:
+        # a loose prior lets them absorb IMU tilt)
         self._priors = StaticPriors(dict(self._statics.vectors), dict(self._statics.axes), vsig, asig,
-                                    None if known is None else nz.bias_acc_sigma_calibrated)
+                                    nz.bias_acc_sigma_calibrated if held else None)
         M = frames.static_frames(self._statics.vectors, self._statics.axes, pelvis_up)
         if self._foot_M is None:
             self._foot_M = _foot_frames(bi.R, M, 1.0 / rate)
@@ -1767,6 +1778,30 @@ def _warmup_data(warm: list[GridStep]) -> _WarmupData:
             for i, seg in enumerate(SEGMENTS)}
     gyr_c = {seg: gyr[seg] - bias[seg] for seg in SEGMENTS}
     return _WarmupData(t, acc, gyr, gyr_c, Rf, bias, absent, 1.0 / float(np.median(np.diff(t))))
+
+
+@dataclass(frozen=True)
+class _WarmupFit:
+    """Result of the warm-up identification.
+
+    Attributes:
+        algebraic: the batch identification (:func:`~kinestream.estimator.init.initialise`).
+        refined: the batch LM refinement of it; ``algebraic`` itself when no refinement ran.
+        gyr_bias / acc_bias: the refinement's static IMU biases (SEGMENTS keys; rad/s, m/s²), empty
+            without one.
+        cpu_s: CPU time of both, s.
+    """
+
+    algebraic: init.BodyInit
+    refined: init.BodyInit
+    gyr_bias: dict[str, np.ndarray]
+    acc_bias: dict[str, np.ndarray]
+    cpu_s: float
+
+    @property
+    def by_batch(self) -> bool:
+        """Whether the batch LM refined the identification."""
+        return self.refined is not self.algebraic
 
 
 @dataclass

@@ -157,7 +157,9 @@ def test_warmup_refinement(sim_treadmill, replay_run):
     """The warm-up refined by the batch LM (on a background thread; streaming starts one warm-up
     length after the buffer): the refined stream still covers the recording from its first step,
     live angles start after that wait, and the hips are closer to the truth than from the algebraic
-    identification alone (the replay_run fixture, same recording and options otherwise)."""
+    identification alone (the replay_run fixture, same recording and options otherwise). The stream
+    starts from the refinement's biases and holds its axes as a calibration's: with the loose
+    self-calibration priors on them the hips were 0.62/0.87/0.59/0.85."""
     from kinestream.estimator.streaming import StreamingOptions
 
     records = []
@@ -177,9 +179,9 @@ def test_warmup_refinement(sim_treadmill, replay_run):
         return np.array([errs[c] for c in ("hip_flexion_r", "hip_adduction_r", "hip_flexion_l",
                                            "hip_adduction_l")])
 
-    # measured: 0.66/0.91/0.62/0.91 deg refined, 1.21/1.83/0.69/0.88 from the algebraic identification
+    # measured: 0.38/0.70/0.38/0.62 deg refined, 1.21/1.83/0.69/0.88 from the algebraic identification
     refined, algebraic = hip_errors(records), hip_errors(replay_run[2])
-    assert np.all(refined < 1.2) and refined.mean() < algebraic.mean() - 0.2, (refined, algebraic)
+    assert np.all(refined < 0.85) and refined.mean() < 0.6, (refined, algebraic)
 
 
 def test_refined_matches_live_closely_on_the_same_steps(replay_run):
