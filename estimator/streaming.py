@@ -121,7 +121,12 @@ class StreamingOptions:
         marginalize_every_s: keyframes are marginalised in blocks of this length (their keys share
             one timestamp): with iSAM2 a marginalisation re-eliminates the whole window (the oldest
             keyframe sits at the far end of the chain), so it is done once per block, not per keyframe.
-        init_s: warm-up buffer when vectors and axes are known (heading alignment only).
+        init_s: warm-up buffer when vectors and axes are known (heading alignment and the batch
+            refinement of the relative headings). The longer, the better the headings the stream
+            starts from and keeps (the hip-rotation anchor holds their level): calibrated, refined
+            hip adduction 5 s -> 15 s: s01-treadmill 1.53 -> 1.48, s02-treadmill 1.92 -> 1.78,
+            s01-home 0.92 -> 0.80 deg (30 s: 1.43 / 1.78 / 0.79, but ankle dorsiflexion +0.05 and
+            s02 hip flexion +0.12).
         selfcal_s: warm-up buffer for a self-calibration (batch identification of vectors and axes).
         min_motion_s: the warm-up also needs this much movement (a leg IMU turning faster than
             ``motion_rate_rad_s``): headings and joint vectors are not observable while standing.
@@ -180,7 +185,7 @@ class StreamingOptions:
     keyframe_rate_hz: float = 5.0
     lag_s: float = 4.0
     marginalize_every_s: float = 2.0
-    init_s: float = 5.0
+    init_s: float = 15.0
     selfcal_s: float = 30.0
     min_motion_s: float = 3.0
     motion_rate_rad_s: float = 1.0

@@ -104,7 +104,7 @@ def run_command(
                                           help="Folder of the persisted estimator state (resume)."),
     box_id: str = typer.Option("box01", "--box-id", help="Box id for Zenoh keys (recordings)."),
     selfcal_s: float = typer.Option(30.0, "--selfcal-s", help="Self-calibration batch length, s."),
-    init_s: float = typer.Option(5.0, "--init-s",
+    init_s: float = typer.Option(15.0, "--init-s",
                                  help="Warm-up with a calibration or saved state (heading alignment), s."),
     lag_s: float | None = typer.Option(None, "--lag-s",
                                        help="Fixed-lag window, s (default: the configuration's, else 4)."),
