@@ -127,6 +127,9 @@ class StreamingOptions:
             hip adduction 5 s -> 15 s: s01-treadmill 1.53 -> 1.48, s02-treadmill 1.92 -> 1.78,
             s01-home 0.92 -> 0.80 deg (30 s: 1.43 / 1.78 / 0.79, but ankle dorsiflexion +0.05 and
             s02 hip flexion +0.12).
+        init_unrefined_s: with known statics and no batch refinement (``warmup_refine`` off, an IMU
+            absent, a knee that fails the model fit), the heading alignment uses only the buffer's
+            last this many seconds (:meth:`StreamingEstimator._aligned_on_tail`).
         selfcal_s: warm-up buffer for a self-calibration (batch identification of vectors and axes).
         min_motion_s: the warm-up also needs this much movement (a leg IMU turning faster than
             ``motion_rate_rad_s``): headings and joint vectors are not observable while standing.
@@ -186,6 +189,7 @@ class StreamingOptions:
     lag_s: float = 4.0
     marginalize_every_s: float = 2.0
     init_s: float = 15.0
+    init_unrefined_s: float = 5.0
     selfcal_s: float = 30.0
     min_motion_s: float = 3.0
     motion_rate_rad_s: float = 1.0
@@ -643,7 +647,7 @@ class StreamingEstimator:
             while len(self._warm) > 2 and self._warm[-1].t_s - self._warm[0].t_s > o.max_warmup_s:
                 self._warm.pop(0)  # no motion for a long time: keep a sliding buffer
                 self._moving_n -= self._warm_moving.popleft()
-            need = o.init_s if self.known is not None else o.selfcal_s
+            need = o.selfcal_s if self.known is None else o.init_s if o.warmup_refine else o.init_unrefined_s
             span = step.t_s - self._warm[0].t_s
             moving_s = self._moving_n * span / max(1, len(self._warm) - 1)
             if span < need or moving_s < min(o.min_motion_s, need):
@@ -743,7 +747,10 @@ class StreamingEstimator:
         unfit = [k for k in ("knee_r", "knee_l") if not _knee_fits(bi.joints.get(k))]
 
         def algebraic_only() -> _WarmupFit:
-            return _WarmupFit(bi, bi, {}, {}, time.thread_time() - c0)
+            if known is None:
+                return _WarmupFit(bi, bi, {}, {}, time.thread_time() - c0)
+            alg, first = self._aligned_on_tail(data, bi)
+            return _WarmupFit(alg, alg, {}, {}, time.thread_time() - c0, first)
 
         if not self.opts.warmup_refine or data.absent or unfit:
             return algebraic_only()
@@ -773,6 +780,23 @@ class StreamingEstimator:
         return _WarmupFit(bi, refined, dict(res.statics.gyr_bias), dict(res.statics.acc_bias),
                           time.thread_time() - c0)
 
+    def _aligned_on_tail(self, data: _WarmupData, bi: init.BodyInit) -> tuple[init.BodyInit, int]:
+        """Known statics and no batch refinement: the algebraic heading alignment of the buffer's last
+        ``init_unrefined_s`` only, and the index of the first buffered step it covers.
+
+        The alignment fits a linear drift of each relative heading, which the fused headings follow
+        less well the longer the buffer: calibrated, unrefined, refined-stream hip adduction from a
+        15 s buffer 2.17 (s01-treadmill) and 3.69 (s02-treadmill), from 5 s 1.68 and 2.94 deg (with
+        the 15 s buffer's older steps kept at held heading offsets 2.04 and 3.50: the hip-rotation
+        anchor takes its level from them). The knee model-fit figures stay those of the whole buffer."""
+        n0 = int(np.searchsorted(data.t, data.t[-1] - self.opts.init_unrefined_s))
+        if n0 == 0:
+            return bi, 0
+        tail = _warmup_slice(data, n0)
+        a = init.initialise(tail.t, tail.acc, tail.gyr_c, tail.Rf, tail.rate, self.known.vectors,
+                            self._carried_axes(), absent=tail.absent)
+        return init.BodyInit(a.R, a.vectors, a.axes, bi.joints), n0
+
     def _catch_up(self, n: int) -> list[JointAngles]:
         """Stream up to ``n`` buffered steps (the warm-up's first, with their heading offsets).
 
@@ -798,6 +822,10 @@ class StreamingEstimator:
         import time
 
         algebraic, bi, identify_cpu_s = fit.algebraic, fit.refined, fit.cpu_s
+        if fit.first:
+            log.warning("warm-up not refined: streaming from its last %.1f s (no angles before %.2f s)",
+                        warm[-1].t_s - warm[fit.first].t_s, warm[fit.first].t_s)
+            warm, data = warm[fit.first:], _warmup_slice(data, fit.first)
 
         t0 = time.perf_counter()
         t, acc, gyr_c, Rf, bias, absent, rate = (data.t, data.acc, data.gyr_c, data.Rf, data.bias,
@@ -1785,6 +1813,15 @@ def _warmup_data(warm: list[GridStep]) -> _WarmupData:
     return _WarmupData(t, acc, gyr, gyr_c, Rf, bias, absent, 1.0 / float(np.median(np.diff(t))))
 
 
+def _warmup_slice(data: _WarmupData, n0: int) -> _WarmupData:
+    """The warm-up arrays from step ``n0`` on."""
+    def cut(d: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {k: v[n0:] for k, v in d.items()}
+
+    return replace(data, t=data.t[n0:], acc=cut(data.acc), gyr=cut(data.gyr), gyr_c=cut(data.gyr_c),
+                   Rf=cut(data.Rf))
+
+
 @dataclass(frozen=True)
 class _WarmupFit:
     """Result of the warm-up identification.
@@ -1802,6 +1839,7 @@ class _WarmupFit:
     gyr_bias: dict[str, np.ndarray]
     acc_bias: dict[str, np.ndarray]
     cpu_s: float
+    first: int = 0  #: index of the first warm-up step the fit covers (earlier steps give no angles)
 
     @property
     def by_batch(self) -> bool:

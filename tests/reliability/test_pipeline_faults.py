@@ -310,6 +310,36 @@ def test_known_statics_keep_a_leg_without_its_thigh_imu_flowing(tmp_path):
     assert np.all(without < with_all + 0.3) and np.all(without < 1.5), (with_all, without)
 
 
+def test_known_statics_without_a_refinement_stream_from_the_short_alignment(tmp_path, caplog):
+    """An IMU absent with known statics: no batch refinement of the (15 s) warm-up, so the headings
+    come from the algebraic alignment of its last ``init_unrefined_s`` only (a longer one follows
+    the fused headings' drift less well), and the angles start there, with a warning."""
+    import copy
+    import logging
+
+    from kinestream.sim import simulate, write_recording
+
+    rec = write_recording(simulate("treadmill", 24.0, seed=4), tmp_path / "sim")
+    first = StreamingEstimator(StreamingOptions(selfcal_s=8.0, init_s=3.0))
+    Pipeline(open_recording(rec / "recording.kcap"), first, []).run()
+    cut = cut_port(rec / "recording.kcap", tmp_path / "cut.kcap", "thigh_l", -1.0, 1e9)
+    opts = StreamingOptions()
+    records = []
+    est = StreamingEstimator(opts, statics=copy.deepcopy(first.statics), foot_M=first.foot_frames)
+    with caplog.at_level(logging.WARNING, logger="kinestream.estimator.streaming"):
+        Pipeline(open_recording(cut), est, [CallbackListener(records.append)]).run()
+    refined = [r for r in records if r.stage == "refined"]
+    t0 = opts.init_s - opts.init_unrefined_s
+    assert abs(refined[0].t_s - t0) < 0.1, refined[0].t_s
+    assert "warm-up not refined: streaming from its last 5.0 s" in caplog.text
+    gone = [i for i, c in enumerate(ANGLE_COLUMNS) if c.endswith("_l") and c.startswith(("hip_", "knee_"))]
+    kept = [i for i in range(18) if i not in gone]
+    a = np.array([r.angles_deg for r in refined])
+    assert np.all(np.isfinite(a[:, kept])) and est.failures == 0
+    right = [ANGLE_COLUMNS.index(c) for c in ("hip_flexion_r", "knee_flexion_r")]
+    assert np.all(_sagittal_shape_rmse(records, rec / "truth.csv", right, t0 + 1.0) < 2.0)
+
+
 def test_a_silent_pelvis_takes_only_the_hips(tmp_path):
     """The pelvis IMU (the grid's clock) out for 3 s: the grid runs on another IMU's samples, the
     hips are NaN while it is out, knees and ankles keep flowing, and the hips come back."""
