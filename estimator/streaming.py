@@ -1827,7 +1827,8 @@ class _WarmupFit:
     """Result of the warm-up identification.
 
     Attributes:
-        algebraic: the batch identification (:func:`~kinestream.estimator.init.initialise`).
+        algebraic: the algebraic identification (:func:`~kinestream.estimator.init.initialise`) of the
+            warm-up steps from ``first`` on.
         refined: the batch LM refinement of it; ``algebraic`` itself when no refinement ran.
         gyr_bias / acc_bias: the refinement's static IMU biases (SEGMENTS keys; rad/s, m/s²), empty
             without one.

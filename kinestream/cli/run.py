@@ -105,7 +105,8 @@ def run_command(
     box_id: str = typer.Option("box01", "--box-id", help="Box id for Zenoh keys (recordings)."),
     selfcal_s: float = typer.Option(30.0, "--selfcal-s", help="Self-calibration batch length, s."),
     init_s: float = typer.Option(15.0, "--init-s",
-                                 help="Warm-up with a calibration or saved state (heading alignment), s."),
+                                 help="Warm-up with a calibration or saved state (headings refined by "
+                                      "batch LM), s; unrefined, the alignment uses its last 5 s."),
     lag_s: float | None = typer.Option(None, "--lag-s",
                                        help="Fixed-lag window, s (default: the configuration's, else 4)."),
     hip_drift: bool = typer.Option(True, "--hip-drift/--no-hip-drift",
