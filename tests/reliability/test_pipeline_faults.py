@@ -34,6 +34,9 @@ OUT = (14.0, 17.0)
 NAN_SPAN = (8.0, 8.1)
 LEFT_ANKLE = [i for i, c in enumerate(ANGLE_COLUMNS) if c.startswith("ankle_") and c.endswith("_l")]
 UNAFFECTED = [i for i in range(18) if i not in LEFT_ANKLE]
+#: the joints of thigh_l (left hip and knee)
+LEFT_HIP_KNEE = [i for i, c in enumerate(ANGLE_COLUMNS)
+                 if c.endswith("_l") and c.startswith(("hip_", "knee_"))]
 #: Well-observed sagittal angles of the joints that do not depend on foot_l.
 SAGITTAL = [ANGLE_COLUMNS.index(c) for c in ("hip_flexion_r", "hip_flexion_l", "knee_flexion_r",
                                                "knee_flexion_l", "ankle_dorsiflexion_r")]
@@ -278,30 +281,41 @@ def _sagittal_shape_rmse(records, truth_csv, cols, t_from: float, t_to: float = 
     return np.sqrt(np.mean((e - e.mean(axis=0)) ** 2, axis=0))
 
 
-def test_known_statics_keep_a_leg_without_its_thigh_imu_flowing(tmp_path):
+@pytest.fixture(scope="module")
+def no_thigh_l(tmp_path_factory):
+    """A simulated walk, the statics a self-calibration found on it, and the walk with thigh_l
+    absent from the start: (folder, its statics, its foot frames, the cut recording)."""
+    from kinestream.sim import simulate, write_recording
+
+    tmp = tmp_path_factory.mktemp("nothigh")
+    rec = write_recording(simulate("treadmill", 24.0, seed=4), tmp / "sim")
+    first = StreamingEstimator(StreamingOptions(selfcal_s=8.0, init_s=3.0))
+    Pipeline(open_recording(rec / "recording.kcap"), first, []).run()
+    cut = cut_port(rec / "recording.kcap", tmp / "cut.kcap", "thigh_l", -1.0, 1e9)
+    return rec, first.statics, first.foot_frames, cut
+
+
+def _run_known(src, statics, foot_M, opts: StreamingOptions):
+    """Stream ``src`` with a copy of known statics: (records, estimator)."""
+    import copy
+
+    records = []
+    est = StreamingEstimator(opts, statics=copy.deepcopy(statics), foot_M=foot_M)
+    Pipeline(open_recording(src), est, [CallbackListener(records.append)]).run()
+    return records, est
+
+
+def test_known_statics_keep_a_leg_without_its_thigh_imu_flowing(no_thigh_l):
     """With vectors and axes known (calibration file or persisted state), thigh_l absent from the
     start takes only the left hip and knee: the left shank and foot float (no joint to the pelvis)
     and the left ankle angles flow as accurately as with all seven IMUs."""
-    import copy
-
-    from kinestream.sim import simulate, write_recording
-
-    rec = write_recording(simulate("treadmill", 20.0, seed=4), tmp_path / "sim")
-    first = StreamingEstimator(StreamingOptions(selfcal_s=8.0, init_s=3.0))
-    Pipeline(open_recording(rec / "recording.kcap"), first, []).run()
-    runs = {}
-    cut = cut_port(rec / "recording.kcap", tmp_path / "cut.kcap", "thigh_l", -1.0, 1e9)
-    for name, src in (("all", rec / "recording.kcap"), ("no_thigh_l", cut)):
-        records = []
-        est = StreamingEstimator(StreamingOptions(init_s=3.0), statics=copy.deepcopy(first.statics),
-                                 foot_M=first.foot_frames)
-        Pipeline(open_recording(src), est, [CallbackListener(records.append)]).run()
-        runs[name] = (records, est)
+    rec, statics, foot_M, cut = no_thigh_l
+    runs = {name: _run_known(src, statics, foot_M, StreamingOptions(init_s=3.0))
+            for name, src in (("all", rec / "recording.kcap"), ("no_thigh_l", cut))}
     records, est = runs["no_thigh_l"]
     refined = np.array([r.angles_deg for r in records if r.stage == "refined"])
-    gone = [i for i, c in enumerate(ANGLE_COLUMNS) if c.endswith("_l") and c.startswith(("hip_", "knee_"))]
-    assert len(refined) > 3000 and np.all(np.isnan(refined[:, gone]))
-    kept = [i for i in range(18) if i not in gone]
+    assert len(refined) > 3000 and np.all(np.isnan(refined[:, LEFT_HIP_KNEE]))
+    kept = [i for i in range(18) if i not in LEFT_HIP_KNEE]
     assert np.all(np.isfinite(refined[:, kept]))
     assert est.failures == 0
     ankle_l = [ANGLE_COLUMNS.index("ankle_dorsiflexion_l"), ANGLE_COLUMNS.index("ankle_inversion_l")]
@@ -310,30 +324,21 @@ def test_known_statics_keep_a_leg_without_its_thigh_imu_flowing(tmp_path):
     assert np.all(without < with_all + 0.3) and np.all(without < 1.5), (with_all, without)
 
 
-def test_known_statics_without_a_refinement_stream_from_the_short_alignment(tmp_path, caplog):
+def test_known_statics_without_a_refinement_stream_from_the_short_alignment(no_thigh_l, caplog):
     """An IMU absent with known statics: no batch refinement of the (15 s) warm-up, so the headings
     come from the algebraic alignment of its last ``init_unrefined_s`` only (a longer one follows
     the fused headings' drift less well), and the angles start there, with a warning."""
-    import copy
     import logging
 
-    from kinestream.sim import simulate, write_recording
-
-    rec = write_recording(simulate("treadmill", 24.0, seed=4), tmp_path / "sim")
-    first = StreamingEstimator(StreamingOptions(selfcal_s=8.0, init_s=3.0))
-    Pipeline(open_recording(rec / "recording.kcap"), first, []).run()
-    cut = cut_port(rec / "recording.kcap", tmp_path / "cut.kcap", "thigh_l", -1.0, 1e9)
+    rec, statics, foot_M, cut = no_thigh_l
     opts = StreamingOptions()
-    records = []
-    est = StreamingEstimator(opts, statics=copy.deepcopy(first.statics), foot_M=first.foot_frames)
     with caplog.at_level(logging.WARNING, logger="kinestream.estimator.streaming"):
-        Pipeline(open_recording(cut), est, [CallbackListener(records.append)]).run()
+        records, est = _run_known(cut, statics, foot_M, opts)
     refined = [r for r in records if r.stage == "refined"]
     t0 = opts.init_s - opts.init_unrefined_s
     assert abs(refined[0].t_s - t0) < 0.1, refined[0].t_s
     assert "warm-up not refined: streaming from its last 5.0 s" in caplog.text
-    gone = [i for i, c in enumerate(ANGLE_COLUMNS) if c.endswith("_l") and c.startswith(("hip_", "knee_"))]
-    kept = [i for i in range(18) if i not in gone]
+    kept = [i for i in range(18) if i not in LEFT_HIP_KNEE]
     a = np.array([r.angles_deg for r in refined])
     assert np.all(np.isfinite(a[:, kept])) and est.failures == 0
     right = [ANGLE_COLUMNS.index(c) for c in ("hip_flexion_r", "knee_flexion_r")]
