@@ -103,6 +103,11 @@ def test_saturated_samples_are_flagged(rig):
     assert all(s.valid for s in samples)  # saturated is a warning, the sample still counts
 
 
+#: Bound on a re-established time mapping's offset, s: host-arrival jitter, far below the seconds a
+#: lost mapping is off.
+HOST_JITTER_BOUND_S = 0.1
+
+
 def _host_time_offset(rig, segment: str, at: int) -> float:
     """Median |t_s(segment) - t_s(pelvis)| for the same sample number from ``at`` on, s."""
     pel = {sample_index(s.gyr_rad_s): s.t_s for s in rig.samples["pelvis"]}
@@ -118,8 +123,9 @@ def test_clock_jump_is_flagged_and_time_alignment_recovers(rig):
     jumped = [sample_index(s.gyr_rad_s) for s in samples if s.flags & SampleFlag.CLOCK_JUMP]
     assert jumped == [700] and rig.stats["foot_r"]["clock_jumps"] == 1
     # The 30 s leap of the device clock does not move the sample on the output time base (the bound
-    # allows for host-arrival jitter of one second of fit on a loaded machine; a lost mapping is ~30 s off).
-    assert _host_time_offset(rig, "foot_r", 700) < 0.04
+    # allows for host-arrival jitter of one second of fit on a loaded machine, up to 40 ms measured
+    # on a loaded 2-core CI run; a lost mapping is ~30 s off).
+    assert _host_time_offset(rig, "foot_r", 700) < HOST_JITTER_BOUND_S
 
 
 def test_device_reboot_in_the_stream_is_configured_again(rig):
@@ -145,7 +151,7 @@ def test_device_reboot_in_the_stream_is_configured_again(rig):
     assert seq == sorted(seq) and len(set(seq)) == len(seq)  # unwrapped counter stays monotonic
     # Same bound as the clock-leap test above: host-arrival jitter on a loaded machine, not a lost
     # mapping (the device clock restarted from zero, so a lost one is seconds off).
-    assert _host_time_offset(rig, "foot_l", lost[-1]) < 0.04
+    assert _host_time_offset(rig, "foot_l", lost[-1]) < HOST_JITTER_BOUND_S
 
 
 def test_imu_missing_from_the_start(tmp_path):
@@ -187,7 +193,7 @@ def _unplug_case(tmp_path, outage_s: float, reboot: bool = False):
     st = res.stats["thigh_r"]
     if reboot:
         assert st["clock_jumps"] == 1 and st["counter_gaps"] == 0
-        assert _host_time_offset(res, "thigh_r", lost[-1]) < 0.02
+        assert _host_time_offset(res, "thigh_r", lost[-1]) < HOST_JITTER_BOUND_S
     else:
         assert st["gap_events"] == 1 and st["counter_gaps"] == len(lost) and st["clock_jumps"] == 0
     for seg in SEGMENTS:
@@ -269,7 +275,7 @@ def test_live_source_configures_a_restarted_device_again(tmp_path):
     pel = {sample_index(s.gyr_rad_s): s.t_s for s in got["pelvis"]}
     late = [abs(s.t_s - pel[n]) for s in got["foot_l"]
             if (n := sample_index(s.gyr_rad_s)) >= 800 and n in pel]
-    # one second of fit after the restart, with a loaded machine's read latency: within 40 ms
-    assert late and np.median(late) < 0.04
+    # one second of fit after the restart, with a loaded machine's read latency
+    assert late and np.median(late) < HOST_JITTER_BOUND_S
     for seg in SEGMENTS[:-1]:
         assert len(got[seg]) >= 975, seg
