@@ -131,6 +131,10 @@ class StreamingOptions:
             absent, a knee that fails the model fit), the heading alignment uses only the buffer's
             last this many seconds (:meth:`StreamingEstimator._aligned_on_tail`).
         selfcal_s: warm-up buffer for a self-calibration (batch identification of vectors and axes).
+            A longer one is less likely to place a knee centre centimetres along its axis (see
+            docs/accuracy.md): refined, simulated 10-minute home walk (seed 11) 30 s -> 45 s:
+            0.79/0.79/0.84/0.52/0.58 -> 0.30/0.59/0.78/0.35/0.57 deg hip flexion/adduction/rotation/
+            knee/ankle (seed 12 and the shared recordings unchanged within 0.04).
         min_motion_s: the warm-up also needs this much movement (a leg IMU turning faster than
             ``motion_rate_rad_s``): headings and joint vectors are not observable while standing.
         motion_rate_rad_s: rate threshold of "movement", rad/s.
@@ -190,7 +194,7 @@ class StreamingOptions:
     marginalize_every_s: float = 2.0
     init_s: float = 15.0
     init_unrefined_s: float = 5.0
-    selfcal_s: float = 30.0
+    selfcal_s: float = 45.0
     min_motion_s: float = 3.0
     motion_rate_rad_s: float = 1.0
     max_warmup_s: float = 120.0

@@ -146,7 +146,7 @@ def main(argv: list[str]) -> int:
                     help="data seconds replayed at speed 1.0 (self-calibrating, live angles start after "
                          "the 30 s warm-up, its refinement and the catch-up: ~80 s)")
     ap.add_argument("--home-min", type=float, default=30.0, help="simulated home recording length, min")
-    ap.add_argument("--selfcal-s", type=float, default=30.0)
+    ap.add_argument("--selfcal-s", type=float, default=StreamingOptions.selfcal_s)
     ap.add_argument("--lag-s", type=float, default=4.0)
     ap.add_argument("--keyframe-hz", type=float, default=5.0)
     args = ap.parse_args(argv)

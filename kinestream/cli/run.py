@@ -103,7 +103,7 @@ def run_command(
     state_dir: Path | None = typer.Option(None, "--state-dir",
                                           help="Folder of the persisted estimator state (resume)."),
     box_id: str = typer.Option("box01", "--box-id", help="Box id for Zenoh keys (recordings)."),
-    selfcal_s: float = typer.Option(30.0, "--selfcal-s", help="Self-calibration batch length, s."),
+    selfcal_s: float = typer.Option(45.0, "--selfcal-s", help="Self-calibration batch length, s."),
     init_s: float = typer.Option(15.0, "--init-s",
                                  help="Warm-up with a calibration or saved state (headings refined by "
                                       "batch LM), s; unrefined, the alignment uses its last 5 s."),
