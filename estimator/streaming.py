@@ -134,7 +134,7 @@ class StreamingOptions:
             A longer one is less likely to place a knee centre centimetres along its axis (see
             docs/accuracy.md): refined, simulated 10-minute home walk (seed 11) 30 s -> 45 s:
             0.79/0.79/0.84/0.52/0.58 -> 0.30/0.59/0.78/0.35/0.57 deg hip flexion/adduction/rotation/
-            knee/ankle (seed 12 and the shared recordings unchanged within 0.04).
+            knee/ankle (seed 12 and the shared recordings within 0.05).
         min_motion_s: the warm-up also needs this much movement (a leg IMU turning faster than
             ``motion_rate_rad_s``): headings and joint vectors are not observable while standing.
         motion_rate_rad_s: rate threshold of "movement", rad/s.
