@@ -43,7 +43,16 @@ class ModelOptions:
         samples_per_keyframe: IMU samples preintegrated per keyframe (200 Hz data: 40 → 5 Hz).
         merged: evaluate each per-keyframe factor family in one vectorised call
             (:mod:`~kinestream.estimator.factors_keyframe`; same residuals, ~3× faster).
-        hip_hinge: loose hip hinge with one shared pelvis axis (paper augmentation 2).
+        hip_hinge: loose hip hinge with one shared pelvis axis (paper augmentation 2), written in the
+            pelvis frame: the thighs' rates relative to the pelvis lie along that axis.
+        hip_hinge_thigh: also write it in each thigh's frame about a per-thigh axis (bioslam's second
+            pair of hip factors). Off by default: seen from a thigh, the pelvis's own tilt and
+            obliquity rates are motion off any thigh-fixed axis, and being small they are fitted
+            by turning the thigh about the vertical: on s01-treadmill that half alone puts the
+            thighs 10-19° from their true heading relative to the pelvis, and with both halves
+            they sat 3° / 6° off (right / left), against 2° / 3.5° with the pelvis half alone
+            (docs/accuracy.md). Off, the per-thigh hip axes are not in the graph; their
+            identified values are kept in the statics (the slip monitor uses them).
         ankle_hinge: loose ankle hinge.
         segment_factors: length priors, one-sided limits, left/right equality, knee axis angle.
         axis_angle_deg: knee axis to femur / tibia angle prior, degrees (both legs; axes point right).
@@ -53,6 +62,7 @@ class ModelOptions:
     samples_per_keyframe: int = 40
     merged: bool = True
     hip_hinge: bool = True
+    hip_hinge_thigh: bool = False
     ankle_hinge: bool = True
     segment_factors: bool = True
     axis_angle_deg: float = 90.0
@@ -107,26 +117,26 @@ def add_keyframe_factors(graph: gtsam.NonlinearFactorGraph, k: int, gyr_k: dict[
     ``gyr_k``: segment -> raw gyro sample at the keyframe (rad/s, IMU frame). A segment missing from it
     (an IMU without data at this keyframe) gets no factor, nor do the joints it belongs to.
     """
-    nz = opts.noise
-    n_w = iso(3, nz.angvel_sigma)
-    n_j = iso(3, nz.joint_centre_sigma)
-    n_h = {"knee": iso(4, nz.hinge_sigma_knee), "hip": iso(4, nz.hinge_sigma_hip),
-           "ankle": iso(4, nz.hinge_sigma_ankle)}
     if opts.merged:
         _add_keyframe_factors_merged(graph, k, gyr_k, opts)
         return
+    nz = opts.noise
+    n_w = iso(3, nz.angvel_sigma)
+    n_j = iso(3, nz.joint_centre_sigma)
+    sig_h = {"knee": nz.hinge_sigma_knee, "hip": nz.hinge_sigma_hip, "ankle": nz.hinge_sigma_ankle}
     for seg in SEGMENTS:
         if seg in gyr_k:
             graph.add(angvel_factor(K.angvel(seg, k), K.bias(seg), gyr_k[seg], n_w))
     for joint, centre, hinge in _joint_keys(k, opts, gyr_k):
         graph.add(joint_centre_factor(*centre, n_j))
         if hinge is not None:
-            graph.add(hinge_factor(*hinge, n_h[joint]))
+            graph.add(hinge_factor(*hinge, iso(2 if hinge[5] is None else 4, sig_h[joint])))
 
 
 def _joint_keys(k: int, opts: ModelOptions, present):
     """(joint name, centre keys, hinge keys or None) of the joints at keyframe k whose two segments
     are both in ``present``."""
+    axes = set(used_axes(opts))
     for side in ("r", "l"):
         for joint, (p, d) in JOINT_SEGMENTS.items():
             pseg = "pelvis" if p == "pelvis" else f"{p}_{side}"
@@ -139,7 +149,7 @@ def _joint_keys(k: int, opts: ModelOptions, present):
             if not (joint == "hip" and not opts.hip_hinge or joint == "ankle" and not opts.ankle_hinge):
                 ap, ad = K.joint_axes(joint, side)
                 hinge = (K.pose(pseg, k), K.angvel(pseg, k), K.pose(dseg, k), K.angvel(dseg, k),
-                         K.axis(ap), K.axis(ad))
+                         K.axis(ap), K.axis(ad) if ad in axes else None)
             yield joint, centre, hinge
 
 
@@ -160,12 +170,22 @@ def _add_keyframe_factors_merged(graph: gtsam.NonlinearFactorGraph, k: int, gyr_
 def used_axes(opts: ModelOptions) -> list[str]:
     """Axis names present in the graph for these options."""
     out = []
-    for name, (_, joint) in K.AXES.items():
+    for name, (seg, joint) in K.AXES.items():
         j = joint.split("_")[0]
         if j == "hip" and not opts.hip_hinge or j == "ankle" and not opts.ankle_hinge:
             continue
+        if j == "hip" and seg != "pelvis" and not opts.hip_hinge_thigh:
+            continue
         out.append(name)
     return out
+
+
+def held_axes(opts: ModelOptions) -> list[str]:
+    """Axis names the model keeps from the identification without estimating them: the per-thigh
+    hip axes of a hip hinge written in the pelvis frame only (``ModelOptions.hip_hinge_thigh``)."""
+    if not opts.hip_hinge or opts.hip_hinge_thigh:
+        return []
+    return [name for name, (seg, joint) in K.AXES.items() if joint.startswith("hip") and seg != "pelvis"]
 
 
 def add_static_factors(graph: gtsam.NonlinearFactorGraph, priors: StaticPriors, data: WindowData,

@@ -73,29 +73,34 @@ def joint_centres_factor(pairs: Sequence[tuple[int, int, int, int]], sigma_m: fl
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3 * nj, sigma_m), keys, error)
 
 
-def hinges_factor(joints: Sequence[tuple[int, int, int, int, int, int]], sigmas_rad_s: Sequence[float]
-                  ) -> gtsam.CustomFactor:
-    """Two-frame hinge residuals (dim 4 each, rad/s) of several joints at one keyframe.
+def hinges_factor(joints: Sequence[tuple[int, int, int, int, int, int | None]],
+                  sigmas_rad_s: Sequence[float]) -> gtsam.CustomFactor:
+    """Hinge residuals (rad/s) of several joints at one keyframe: dim 4 per two-frame joint, dim 2
+    per joint whose distal axis is None (frame A only, as
+    :func:`~kinestream.estimator.factors_hinge.hinge_factor`).
 
     ``joints``: (pose_A, w_A, pose_B, w_B, axis_A, axis_B) keys per joint; ``sigmas_rad_s`` per joint.
     Axes may be shared between joints (the pelvis hip axis).
     """
     poses = list(dict.fromkeys([k for j in joints for k in (j[0], j[2])]))
     ws = list(dict.fromkeys([k for j in joints for k in (j[1], j[3])]))
-    axes = list(dict.fromkeys([k for j in joints for k in (j[4], j[5])]))
+    axes = list(dict.fromkeys([k for j in joints for k in (j[4], j[5]) if k is not None]))
     keys = poses + ws + axes
     pi, wi, ai = _index(poses), _index(ws), _index(axes)
-    # both halves of every joint as one batch: half h = (frame, other, axis)
-    fa = np.array([pi[j[0]] for j in joints] + [pi[j[2]] for j in joints])
-    fb = np.array([pi[j[2]] for j in joints] + [pi[j[0]] for j in joints])
-    wa = np.array([wi[j[1]] for j in joints] + [wi[j[3]] for j in joints])
-    wb = np.array([wi[j[3]] for j in joints] + [wi[j[1]] for j in joints])
-    ka = np.array([ai[j[4]] for j in joints] + [ai[j[5]] for j in joints])
-    nj = len(joints)
-    nh = 2 * nj
-    # residual row order: joint 0 [A(2), B(2)], joint 1 [...]: half h -> rows
-    half_rows = np.array([4 * i for i in range(nj)] + [4 * i + 2 for i in range(nj)])
-    sig = np.repeat(np.asarray(sigmas_rad_s, dtype=float), 4)
+    # the halves (frame pose, frame rate, other pose, other rate, axis) of all joints, in residual
+    # row order: joint 0 [A(2), B(2)], joint 1 [A(2)], ...
+    halves, sig = [], []
+    for (xa, wa_, xb, wb_, ka_, kb_), sigma in zip(joints, sigmas_rad_s, strict=True):
+        halves.append((xa, wa_, xb, wb_, ka_))
+        if kb_ is not None:
+            halves.append((xb, wb_, xa, wa_, kb_))
+        sig += [sigma] * (2 if kb_ is None else 4)
+    fa = np.array([pi[h[0]] for h in halves])
+    wa = np.array([wi[h[1]] for h in halves])
+    fb = np.array([pi[h[2]] for h in halves])
+    wb = np.array([wi[h[3]] for h in halves])
+    ka = np.array([ai[h[4]] for h in halves])
+    nh = len(halves)
     np_, nw, na = len(poses), len(ws), len(axes)
     hh = np.arange(nh)
 
@@ -110,9 +115,7 @@ def hinges_factor(joints: Sequence[tuple[int, int, int, int, int, int]], sigmas_
         m = u - w[wa]
         B = Bs[ka]  # (nh, 3, 2)
         Bt = np.swapaxes(B, 1, 2)
-        e_h = np.einsum("nji,nj->ni", B, m)  # (nh, 2)
-        e = np.zeros((nj, 4))
-        e.reshape(-1)[(half_rows[:, None] + np.arange(2)).ravel()] = e_h.ravel()
+        e = np.einsum("nji,nj->ni", B, m)  # (nh, 2)
         if jacobians is not None:
             J_tha = Bt @ _skew_batch(u)
             BtR = Bt @ R_ab
@@ -129,10 +132,9 @@ def hinges_factor(joints: Sequence[tuple[int, int, int, int, int, int]], sigmas_
             Jw[hh, :, wb] = BtR
             Jk = np.zeros((nh, 2, na, 2))
             Jk[hh, :, ka] = J_k
-            order = np.argsort(half_rows)
-            Jx = Jx[order].reshape(4 * nj, np_, 6)
-            Jw = Jw[order].reshape(4 * nj, nw, 3)
-            Jk = Jk[order].reshape(4 * nj, na, 2)
+            Jx = Jx.reshape(2 * nh, np_, 6)
+            Jw = Jw.reshape(2 * nh, nw, 3)
+            Jk = Jk.reshape(2 * nh, na, 2)
             for i in range(np_):
                 jacobians[i] = Jx[:, i, :]
             for i in range(nw):
@@ -141,7 +143,7 @@ def hinges_factor(joints: Sequence[tuple[int, int, int, int, int, int]], sigmas_
                 jacobians[np_ + nw + i] = Jk[:, i, :]
         return e.reshape(-1)
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(sig), keys, error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(np.array(sig)), keys, error)
 
 
 def angvels_factor(items: Sequence[tuple[int, int, np.ndarray]], sigma_rad_s: float) -> gtsam.CustomFactor:

@@ -35,6 +35,7 @@ from kinestream.estimator.bodymodel import (
     StaticPriors,
     WindowData,
     build_window,
+    held_axes,
     used_axes,
 )
 from kinestream.estimator.consensus import consensus_statics
@@ -182,11 +183,15 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, opts: SolveOpti
 
 
 def _extract(values: gtsam.Values, kf: np.ndarray, opts: ModelOptions, pelvis_up,
-             pelvis_right=None) -> tuple[dict, Statics]:
+             pelvis_right=None, held: dict[str, np.ndarray] | None = None) -> tuple[dict, Statics]:
+    """Keyframe orientations and statics of solved ``values``; ``held``: the window's identified
+    axes, of which those the model does not estimate (:func:`held_axes`) go into the statics as
+    they are."""
     R_kf = {seg: np.stack([values.atPose3(K.pose(seg, k)).rotation().matrix() for k in range(len(kf))])
             for seg in SEGMENTS}
     vecs = {n: np.array(values.atPoint3(K.vector(n))) for n in K.VECTORS}
-    axes = {n: np.array(values.atUnit3(K.axis(n)).point3()) for n in used_axes(opts)}
+    axes = {n: np.asarray(held[n], float) for n in held_axes(opts) if held is not None and n in held}
+    axes.update({n: np.array(values.atUnit3(K.axis(n)).point3()) for n in used_axes(opts)})
     gb = {s: np.array(values.atConstantBias(K.bias(s)).gyroscope()) for s in SEGMENTS}
     ab = {s: np.array(values.atConstantBias(K.bias(s)).accelerometer()) for s in SEGMENTS}
     k = axes.get("hip@pelvis")
@@ -322,7 +327,7 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
     wg = build_window(data, bi.R, bi.vectors, bi.axes, priors, opts.model)
     err0 = wg.graph.error(wg.values)
     values, iters, err = _lm(wg.graph, wg.values, opts)
-    _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up, pelvis_right)
+    _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up, pelvis_right, bi.axes)
     t_kf = data.t_s[wg.kf_idx]
     restarts = 0
     slopes = (float("nan"), float("nan"))
@@ -339,8 +344,8 @@ def solve_window(data: WindowData, R_fused: dict[str, np.ndarray], priors: Stati
         if err2 >= 0.99 * err:
             break
         values, err = v2, err2
-        _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up, pelvis_right)
-    R_kf, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up, pelvis_right)
+        _, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up, pelvis_right, bi.axes)
+    R_kf, statics = _extract(values, wg.kf_idx, opts.model, pelvis_up, pelvis_right, bi.axes)
     R_full = {s: interpolate_orientations(data.t_s, wg.kf_idx, R_kf[s], bi.R[s]) for s in SEGMENTS}
     runtime, cpu = time.perf_counter() - t0, time.process_time() - c0
     converged = bool(np.isfinite(err) and err <= err0)

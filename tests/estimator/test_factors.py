@@ -99,6 +99,23 @@ def test_hinge_factor_zero_on_true_hinge_and_jacobians(seed):
     assert_jacobians(f, v2, atol=1e-6)
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_one_frame_hinge_is_the_first_half_of_the_two_frame_hinge(seed):
+    """Without a distal axis the factor is written in frame A only: the two-frame residual's first
+    two rows, zero on a true hinge, with analytic Jacobians."""
+    rng = np.random.default_rng(seed)
+    one = factors_hinge.hinge_factor(1, 2, 3, 4, 5, None, unit_noise(2))
+    two = factors_hinge.hinge_factor(1, 2, 3, 4, 5, 6, unit_noise(4))
+    v = _hinge_values(rng)
+    np.testing.assert_allclose(one.unwhitenedError(v), 0.0, atol=1e-12)
+    v2 = _hinge_values(np.random.default_rng(seed + 100), axis_err=0.3)
+    v2.update(2, v2.atVector(2) + 0.5)
+    assert one.dim() == 2 and list(one.keys()) == [1, 2, 3, 4, 5]
+    np.testing.assert_allclose(one.unwhitenedError(v2), two.unwhitenedError(v2)[:2], atol=1e-12)
+    assert np.linalg.norm(one.unwhitenedError(v2)) > 0.1
+    assert_jacobians(one, v2, atol=1e-6)
+
+
 def test_hinge_residual_norm_equals_orthogonal_rate():
     rng = np.random.default_rng(3)
     Ra, Rb = rand_rot(rng), rand_rot(rng)

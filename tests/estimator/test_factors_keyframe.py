@@ -66,6 +66,18 @@ def test_hinges_factor_matches_singles_with_shared_axis():
     assert_jacobians(merged, v, atol=1e-6)
 
 
+def test_hinges_factor_matches_singles_with_one_frame_joints():
+    """The hip's hinge in the pelvis frame only (no distal axis) next to two-frame joints."""
+    v = _values(np.random.default_rng(5))
+    joints = [(X[0], W[0], X[1], W[1], KA[0], None), (X[0], W[0], X[2], W[2], KA[0], None),
+              (X[1], W[1], X[3], W[3], KA[3], KA[4])]
+    merged = factors_keyframe.hinges_factor(joints, [1.0, 1.0, 1.0])
+    singles = [factors_hinge.hinge_factor(*j, unit(2 if j[5] is None else 4)) for j in joints]
+    assert merged.dim() == 8
+    _compare(merged, singles, v)
+    assert_jacobians(merged, v, atol=1e-6)
+
+
 def test_hinges_factor_sigmas_per_joint():
     v = _values(np.random.default_rng(3))
     joints = [(X[0], W[0], X[1], W[1], KA[0], KA[1]), (X[2], W[2], X[3], W[3], KA[3], KA[4])]
@@ -86,8 +98,9 @@ def test_angvels_factor_matches_singles():
 
 
 def test_keyframe_builders_merged_and_single_agree_also_with_a_segment_missing():
-    """add_keyframe_factors gives the same total error with and without merging, and a segment left
-    out of ``gyr_k`` takes its angular-velocity factor and its joints' factors with it."""
+    """add_keyframe_factors gives the same total error with and without merging (the hip hinge in
+    the pelvis frame only, the default, and in both frames), and a segment left out of ``gyr_k``
+    takes its angular-velocity factor and its joints' factors with it."""
     from kinestream.conventions import SEGMENTS
     from kinestream.estimator import keys as K
     from kinestream.estimator.bodymodel import ModelOptions, add_keyframe_factors
@@ -105,15 +118,18 @@ def test_keyframe_builders_merged_and_single_agree_also_with_a_segment_missing()
         v.insert(K.axis(name), gtsam.Unit3(rng.normal(size=3)))
     gyr = {seg: rng.normal(size=3) for seg in SEGMENTS}
     errors = {}
-    for merged in (True, False):
-        for drop in (None, "shank_l"):
-            g = gtsam.NonlinearFactorGraph()
-            gyr_k = {s: w for s, w in gyr.items() if s != drop}
-            add_keyframe_factors(g, 0, gyr_k, ModelOptions(merged=merged))
-            errors[merged, drop] = g.error(v)
-            if drop:
+    for thigh in (False, True):
+        for merged in (True, False):
+            for drop in (None, "shank_l"):
+                g = gtsam.NonlinearFactorGraph()
+                gyr_k = {s: w for s, w in gyr.items() if s != drop}
+                add_keyframe_factors(g, 0, gyr_k, ModelOptions(merged=merged, hip_hinge_thigh=thigh))
+                errors[thigh, merged, drop] = g.error(v)
                 keys = {key for i in range(g.size()) for key in g.at(i).keys()}
-                assert K.pose(drop, 0) not in keys and K.angvel(drop, 0) not in keys
-    assert np.isclose(errors[True, None], errors[False, None], rtol=1e-9)
-    assert np.isclose(errors[True, "shank_l"], errors[False, "shank_l"], rtol=1e-9)
-    assert errors[True, "shank_l"] < errors[True, None]  # the left knee and ankle terms are gone
+                assert (K.axis("hip_r@thigh_r") in keys) == thigh
+                if drop:
+                    assert K.pose(drop, 0) not in keys and K.angvel(drop, 0) not in keys
+        assert np.isclose(errors[thigh, True, None], errors[thigh, False, None], rtol=1e-9)
+        assert np.isclose(errors[thigh, True, "shank_l"], errors[thigh, False, "shank_l"], rtol=1e-9)
+        assert errors[thigh, True, "shank_l"] < errors[thigh, True, None]  # left knee and ankle gone
+    assert errors[True, True, None] > errors[False, True, None]  # the thigh halves add their terms
