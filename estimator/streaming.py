@@ -87,7 +87,7 @@ from kinestream.estimator.bodymodel import (
     used_axes,
 )
 from kinestream.estimator.keyframes import preintegrate
-from kinestream.estimator.noise import diag, iso, preintegration_params
+from kinestream.estimator.noise import NoiseParams, diag, iso, preintegration_params
 from kinestream.estimator.solve import (
     PELVIS_LINE_TOL_DEG,
     SolveOptions,
@@ -490,6 +490,26 @@ class HipRotationAnchor:
 KNEE_HINGE_MAX_RATIO = 0.4
 
 
+#: Joints whose calibrated hinge axes the smoother holds as the offline solve does
+#: (``axis_prior_sigma_hinge_calibrated``); the others get ``axis_prior_sigma_calibrated``.
+_TIGHT_AXIS_JOINTS = ("ankle",)
+
+
+def held_axis_sigma(name: str, nz: NoiseParams) -> float:
+    """Prior sigma (rad) of a calibrated, or batch-refined, hinge axis in the smoother.
+
+    The knee axes get the looser ``axis_prior_sigma_calibrated``: the gait takes them toward its
+    functional axis, and starting there keeps the thigh frames and the hip adduction offsets from
+    drifting over the first minute (see :meth:`StreamingEstimator._identify_warmup`). The ankle
+    axes are the x axes of the ankles' shank frames and the ankle angles turn with their errors;
+    they keep the solve's ``axis_prior_sigma_hinge_calibrated`` (simulated subject 204, seed 1204:
+    ankle dorsiflexion 1.24 with the looser prior against 0.68 in the offline solve).
+    """
+    if K.AXES[name][1].split("_")[0] in _TIGHT_AXIS_JOINTS:
+        return nz.axis_prior_sigma_hinge_calibrated
+    return nz.axis_prior_sigma_calibrated
+
+
 def _knee_fits(j: init.JointInit | None) -> bool:
     """Whether a knee moved like a hinge over the warm-up (:data:`KNEE_HINGE_MAX_RATIO`); a knee
     without a finite ratio (not identified) counts as fitting."""
@@ -760,14 +780,14 @@ class StreamingEstimator:
             return algebraic_only()
         opts = SolveOptions(model=replace(self.opts.model,
                                           samples_per_keyframe=self._steps_per_keyframe(data.rate)))
-        # the axes get the smoother's own prior (not the offline solve's tighter one for knee and
-        # ankle axes): the stream starts where that prior lets the gait take them, instead of
+        # the axes get the smoother's own priors (held_axis_sigma: the knee axes looser than the
+        # offline solve's): the stream starts where that prior lets the gait take them, instead of
         # drifting there over its first minute with frames and hip adduction offsets in tow
         # (s02-treadmill calibrated: thigh frames 6-9 deg over 55 s; refined hip adduction
-        # 2.29 -> 1.99, s01-home 1.14 -> 0.98, s01-treadmill 1.60 -> 1.63; ankle dorsiflexion +0.03-0.07,
-        # see docs/accuracy.md)
-        priors = None if known is None else priors_from_statics(
-            known, opts.model, axis_sigma=opts.model.noise.axis_prior_sigma_calibrated)
+        # 2.29 -> 1.99, s01-home 1.14 -> 0.98, s01-treadmill 1.60 -> 1.63; see docs/accuracy.md)
+        priors = None if known is None else priors_from_statics(known, opts.model)
+        if priors is not None:
+            priors.axis_sigma.update({n: held_axis_sigma(n, opts.model.noise) for n in priors.axis_sigma})
         window = WindowData(data.t, data.acc, data.gyr, data.bias)
         try:
             res = solve_window(window, data.Rf, priors, opts, known, initial=bi)
@@ -861,7 +881,7 @@ class StreamingEstimator:
         held = known is not None or fit.by_batch
         vsig = {n: nz.vector_prior_sigma_calibrated if known is not None else nz.vector_prior_sigma
                 for n in bi.vectors}
-        asig = {n: nz.axis_prior_sigma_calibrated if held else nz.axis_prior_sigma for n in bi.axes}
+        asig = {n: held_axis_sigma(n, nz) if held else nz.axis_prior_sigma for n in bi.axes}
         self.state = CalibrationState.PROVISIONAL if known is None else CalibrationState(self._known_state)
         for i, seg in enumerate(SEGMENTS):
             self._bias[i] = bias[seg]
@@ -1611,15 +1631,16 @@ class StreamingEstimator:
         st = self._statics
         nz = self.opts.model.noise
         if self.state == CalibrationState.PROVISIONAL:
-            vs, ax = nz.vector_prior_sigma * 0.5, nz.axis_prior_sigma * 0.5
+            vsig = {n: nz.vector_prior_sigma * 0.5 for n in st.vectors}
+            asig = {n: nz.axis_prior_sigma * 0.5 for n in st.axes}
         else:
-            vs, ax = nz.vector_prior_sigma_calibrated, nz.axis_prior_sigma_calibrated
-        vsig, asig = {n: vs for n in st.vectors}, {n: ax for n in st.axes}
+            vsig = {n: nz.vector_prior_sigma_calibrated for n in st.vectors}
+            asig = {n: held_axis_sigma(n, nz) for n in st.axes}
         if self.state == CalibrationState.PROVISIONAL and self._calibrated_names:
             # after a re-calibration only the re-identified statics are provisional
             cal = self._calibrated_names
             vsig.update({n: nz.vector_prior_sigma_calibrated for n in st.vectors if n in cal})
-            asig.update({n: nz.axis_prior_sigma_calibrated for n in st.axes if n in cal})
+            asig.update({n: held_axis_sigma(n, nz) for n in st.axes if n in cal})
         self._priors = StaticPriors(dict(st.vectors), dict(st.axes), vsig, asig, self._priors.acc_bias_sigma)
         # emit everything up to the newest keyframe as refined: the old window ends here
         out_kfs = list(self._kfs)
