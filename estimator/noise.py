@@ -31,11 +31,13 @@ class NoiseParams:
         hinge_sigma_ankle: loose ankle hinge, rad/s.
         axis_prior_sigma: prior on hinge axes identified from the data, rad (tangent space).
         axis_prior_sigma_calibrated: prior on axes taken from a calibration file, rad (the hip axes
-            a window carries over to the next, and the streaming estimator's calibrated axes).
+            a window carries over to the next, and the streaming estimator's calibrated hip and
+            knee axes).
         axis_prior_sigma_hinge_calibrated: prior on the calibration file's knee and ankle axes in an
-            offline solve, rad: the calibration task swings those hinges through large ranges and
-            finds the anatomical axes within ~1–2°, while a gait window on its own turns them 2–13°
-            toward a functional axis that takes up soft-tissue motion.
+            offline solve, and on the ankle axes in the streaming estimator, rad: the calibration task
+            swings those hinges through large ranges and finds the anatomical axes within ~1–2°,
+            while a gait window on its own turns them 2–13° toward a functional axis that takes up
+            soft-tissue motion.
         vector_prior_sigma: prior on IMU→joint vectors from the data-driven initialisation, m.
         vector_prior_sigma_calibrated: prior on vectors from a calibration file, m (the paper's
             augmentation 1, there for the four hip-connected vectors; here for every vector the
