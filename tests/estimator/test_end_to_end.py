@@ -45,6 +45,12 @@ def test_self_calibrated_solve_on_simulated_walk(short_walk):
     assert np.corrcoef(est, sim.truth.angles_deg[:, i])[0, 1] > 0.95
     w = res.windows[0]
     assert w.error_final < w.error_initial
+    # the hip hinge is written in the pelvis frame only: the per-thigh hip axes are not estimated,
+    # but the statics keep their identified values for the slip monitor
+    for s in ("r", "l"):
+        k = w.statics.axes[f"hip_{s}@thigh_{s}"]
+        assert np.linalg.norm(k) == pytest.approx(1.0)
+        assert k @ w.statics.axes[f"knee_{s}@thigh_{s}"] > 0.5  # both point right, near the knee axis
 
 
 def test_solve_without_the_hip_hinge(short_walk):
