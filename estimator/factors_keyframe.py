@@ -90,11 +90,11 @@ def hinges_factor(joints: Sequence[tuple[int, int, int, int, int, int | None]],
     # the halves (frame pose, frame rate, other pose, other rate, axis) of all joints, in residual
     # row order: joint 0 [A(2), B(2)], joint 1 [A(2)], ...
     halves, sig = [], []
-    for (xa, wa_, xb, wb_, ka_, kb_), sigma in zip(joints, sigmas_rad_s, strict=True):
-        halves.append((xa, wa_, xb, wb_, ka_))
-        if kb_ is not None:
-            halves.append((xb, wb_, xa, wa_, kb_))
-        sig += [sigma] * (2 if kb_ is None else 4)
+    for j, sigma in zip(joints, sigmas_rad_s, strict=True):
+        halves.append(j[:5])
+        if j[5] is not None:
+            halves.append((j[2], j[3], j[0], j[1], j[5]))
+        sig += [sigma] * (2 if j[5] is None else 4)
     fa = np.array([pi[h[0]] for h in halves])
     wa = np.array([wi[h[1]] for h in halves])
     fb = np.array([pi[h[2]] for h in halves])

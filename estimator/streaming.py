@@ -490,11 +490,6 @@ class HipRotationAnchor:
 KNEE_HINGE_MAX_RATIO = 0.4
 
 
-#: Joints whose calibrated hinge axes the smoother holds as the offline solve does
-#: (``axis_prior_sigma_hinge_calibrated``); the others get ``axis_prior_sigma_calibrated``.
-_TIGHT_AXIS_JOINTS = ("ankle",)
-
-
 def held_axis_sigma(name: str, nz: NoiseParams) -> float:
     """Prior sigma (rad) of a calibrated, or batch-refined, hinge axis in the smoother.
 
@@ -505,9 +500,8 @@ def held_axis_sigma(name: str, nz: NoiseParams) -> float:
     they keep the solve's ``axis_prior_sigma_hinge_calibrated`` (simulated subject 204, seed 1204:
     ankle dorsiflexion 1.24 with the looser prior against 0.68 in the offline solve).
     """
-    if K.AXES[name][1].split("_")[0] in _TIGHT_AXIS_JOINTS:
-        return nz.axis_prior_sigma_hinge_calibrated
-    return nz.axis_prior_sigma_calibrated
+    ankle = K.AXES[name][1].startswith("ankle")
+    return nz.axis_prior_sigma_hinge_calibrated if ankle else nz.axis_prior_sigma_calibrated
 
 
 def _knee_fits(j: init.JointInit | None) -> bool:
@@ -785,8 +779,9 @@ class StreamingEstimator:
         # drifting there over its first minute with frames and hip adduction offsets in tow
         # (s02-treadmill calibrated: thigh frames 6-9 deg over 55 s; refined hip adduction
         # 2.29 -> 1.99, s01-home 1.14 -> 0.98, s01-treadmill 1.60 -> 1.63; see docs/accuracy.md)
-        priors = None if known is None else priors_from_statics(known, opts.model)
-        if priors is not None:
+        priors = None
+        if known is not None:
+            priors = priors_from_statics(known, opts.model)
             priors.axis_sigma.update({n: held_axis_sigma(n, opts.model.noise) for n in priors.axis_sigma})
         window = WindowData(data.t, data.acc, data.gyr, data.bias)
         try:

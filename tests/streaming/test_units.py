@@ -16,6 +16,7 @@ from kinestream.estimator.streaming import (
     HipRotationAnchor,
     StreamingEstimator,
     angles_deg,
+    held_axis_sigma,
     hip_rotation_factor,
     hip_rotation_rad,
 )
@@ -98,6 +99,20 @@ def test_fusion_stage_names_an_imu_absent_from_the_start_and_runs_the_others():
         assert np.array_equal(R[i], np.eye(3)) and np.array_equal(b[i], np.zeros(3))  # placeholder rows
         others = [j for j in range(len(SEGMENTS)) if j != i]
         assert np.allclose(R[others][:, 2, 2], 1.0, atol=1e-6)  # level sensors: z up
+
+
+def test_held_axes_ankles_as_the_offline_solve_knees_and_hip_looser():
+    """The smoother holds a calibration's ankle axes (the ankles' shank-frame x axes) with the
+    offline solve's prior, the knee and hip axes with the looser streaming one."""
+    from kinestream.estimator import keys as K
+    from kinestream.estimator.noise import NoiseParams
+
+    nz = NoiseParams()
+    assert nz.axis_prior_sigma_hinge_calibrated < nz.axis_prior_sigma_calibrated
+    for name in K.AXES:
+        tight = name.startswith("ankle")
+        assert held_axis_sigma(name, nz) == (nz.axis_prior_sigma_hinge_calibrated if tight
+                                             else nz.axis_prior_sigma_calibrated), name
 
 
 def test_hip_anchor_holds_the_mean_since_calibration_and_reports_a_trend():
