@@ -170,14 +170,19 @@ def _add_keyframe_factors_merged(graph: gtsam.NonlinearFactorGraph, k: int, gyr_
 def used_axes(opts: ModelOptions) -> list[str]:
     """Axis names present in the graph for these options."""
     out = []
-    for name, (seg, joint) in K.AXES.items():
+    for name, (_, joint) in K.AXES.items():
         j = joint.split("_")[0]
         if j == "hip" and not opts.hip_hinge or j == "ankle" and not opts.ankle_hinge:
             continue
-        if j == "hip" and seg != "pelvis" and not opts.hip_hinge_thigh:
+        if _thigh_hip_axis(name) and not opts.hip_hinge_thigh:
             continue
         out.append(name)
     return out
+
+
+def _thigh_hip_axis(name: str) -> bool:
+    seg, joint = K.AXES[name]
+    return joint.startswith("hip") and seg != "pelvis"
 
 
 def held_axes(opts: ModelOptions) -> list[str]:
@@ -185,7 +190,7 @@ def held_axes(opts: ModelOptions) -> list[str]:
     hip axes of a hip hinge written in the pelvis frame only (``ModelOptions.hip_hinge_thigh``)."""
     if not opts.hip_hinge or opts.hip_hinge_thigh:
         return []
-    return [name for name, (seg, joint) in K.AXES.items() if joint.startswith("hip") and seg != "pelvis"]
+    return [name for name in K.AXES if _thigh_hip_axis(name)]
 
 
 def add_static_factors(graph: gtsam.NonlinearFactorGraph, priors: StaticPriors, data: WindowData,

@@ -67,7 +67,8 @@ class _Paced:
 def streaming_options(cfg, lag_s: float | None, **settings):
     """Streaming options of a run: the box configuration's ``[estimator]`` lag and keyframe rate
     (``cfg`` None for a recording), ``lag_s`` (``--lag-s``) over the configured lag, then
-    ``settings``. Raises ValueError for an inconsistent combination (names the setting)."""
+    ``settings`` (None: the estimator's default). Raises ValueError for an inconsistent combination
+    (names the setting)."""
     from kinestream.estimator.streaming import StreamingOptions
 
     tuning = {}
@@ -75,7 +76,7 @@ def streaming_options(cfg, lag_s: float | None, **settings):
         tuning = {"lag_s": cfg.estimator.lag_s, "keyframe_rate_hz": cfg.estimator.keyframe_rate_hz}
     if lag_s is not None:
         tuning["lag_s"] = lag_s
-    return StreamingOptions(**tuning, **settings)
+    return StreamingOptions(**tuning, **{k: v for k, v in settings.items() if v is not None})
 
 
 def _configuration_doc(source: Path, cfg, calibration: Path | None, opts) -> dict:
@@ -103,10 +104,13 @@ def run_command(
     state_dir: Path | None = typer.Option(None, "--state-dir",
                                           help="Folder of the persisted estimator state (resume)."),
     box_id: str = typer.Option("box01", "--box-id", help="Box id for Zenoh keys (recordings)."),
-    selfcal_s: float = typer.Option(45.0, "--selfcal-s", help="Self-calibration batch length, s."),
-    init_s: float = typer.Option(15.0, "--init-s",
-                                 help="Warm-up with a calibration or saved state (headings refined by "
-                                      "batch LM), s; unrefined, the alignment uses its last 5 s."),
+    selfcal_s: float | None = typer.Option(
+        None, "--selfcal-s", help="Self-calibration batch length, s (default: the estimator's, "
+                                  "StreamingOptions.selfcal_s)."),
+    init_s: float | None = typer.Option(
+        None, "--init-s", help="Warm-up with a calibration or saved state (headings refined by batch "
+                               "LM), s (default: StreamingOptions.init_s); unrefined, the alignment "
+                               "uses its last 5 s."),
     lag_s: float | None = typer.Option(None, "--lag-s",
                                        help="Fixed-lag window, s (default: the configuration's, else 4)."),
     hip_drift: bool = typer.Option(True, "--hip-drift/--no-hip-drift",
