@@ -19,15 +19,13 @@ left out, default 10: the standing start).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from kinestream.angles_file import read_angle_csv
 from kinestream.bench import DEFAULT_RECORDING
-from kinestream.bench.relorient import mounting_frames, relative_error_deg
+from kinestream.bench.relorient import ReferenceRecording, relative_error_deg
 from kinestream.conventions import JOINTS, Joint, joint_rotation, joint_slice
 
 
@@ -68,27 +66,23 @@ def floor_residuals_deg(R_prox: np.ndarray, R_dist: np.ndarray, M_prox: np.ndarr
 
 
 def main(argv: list[str]) -> int:
-    from kinestream.estimator.solve import common_grid
-    from kinestream.sources import load_recording
-
     ap = argparse.ArgumentParser(prog="python -m kinestream.bench floor", description=__doc__.split("\n")[0])
     ap.add_argument("--recording", type=Path, default=DEFAULT_RECORDING)
     ap.add_argument("--window-s", type=float, default=1.1)
     ap.add_argument("--skip-s", type=float, default=10.0)
     args = ap.parse_args(argv)
-    meta_path = args.recording / "meta.json"
-    if not meta_path.is_file():
-        ap.error(f"{meta_path} not found: this diagnosis needs a reference recording with its mountings")
-    t, _, gyr = common_grid(load_recording(args.recording / "recording.kcap"))
-    keep = t >= t[0] + args.skip_s
-    t = t[keep]
+    try:
+        ref = ReferenceRecording(args.recording)
+    except FileNotFoundError as exc:
+        ap.error(str(exc))
+    keep = ref.t >= ref.t[0] + args.skip_s
+    t = ref.t[keep]
     dt = float(np.median(np.diff(t)))
-    R = {seg: integrate_gyro(g[keep], dt) for seg, g in gyr.items()}
-    M = mounting_frames(json.loads(meta_path.read_text()))
-    tt, at = read_angle_csv(args.recording / "truth.csv")
-    true = np.stack([np.interp(t, tt, at[:, i]) for i in range(at.shape[1])], axis=1)
+    R = {seg: integrate_gyro(g[keep], dt) for seg, g in ref.gyr.items()}
+    M = ref.M
+    true = ref.true_angles_deg(t)
     window = max(2, int(round(args.window_s / dt)))
-    print(f"{args.recording.name}: gyro-only relative orientation over {window * dt:.2f} s windows, "
+    print(f"{ref.name}: gyro-only relative orientation over {window * dt:.2f} s windows, "
           f"detrended, against the truth: sd of the error rotation vector in the proximal segment's "
           f"axes (deg)")
     print(f"{'joint':8s} {'x':>5s} {'y':>5s} {'z':>5s}")

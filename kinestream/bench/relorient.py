@@ -49,10 +49,34 @@ def relative_error_deg(R_prox: np.ndarray, R_dist: np.ndarray, M_prox: np.ndarra
     return np.degrees(e_prox_imu @ M_prox)
 
 
+class ReferenceRecording:
+    """A reference recording read for a diagnosis: the common sample grid, the true anatomical
+    axes of each segment in its IMU frame (:func:`mounting_frames`) and the true angles."""
+
+    def __init__(self, folder: Path) -> None:
+        """Raises FileNotFoundError when ``folder`` has no ``meta.json`` (the mountings)."""
+        from kinestream.estimator.solve import common_grid
+        from kinestream.sources import load_recording
+
+        meta_path = folder / "meta.json"
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"{meta_path} not found: this diagnosis needs a reference recording "
+                                    f"with its mountings")
+        self.name = folder.name
+        #: common grid: (N,) s, and segment -> (N, 3) m/s², rad/s
+        self.t, self.acc, self.gyr = common_grid(load_recording(folder / "recording.kcap"))
+        self.M = mounting_frames(json.loads(meta_path.read_text()))
+        self._truth = read_angle_csv(folder / "truth.csv")
+
+    def true_angles_deg(self, t: np.ndarray) -> np.ndarray:
+        """(len(t), 18) true clinical angles at the times ``t``, degrees (linear interpolation)."""
+        tt, at = self._truth
+        return np.stack([np.interp(t, tt, at[:, i]) for i in range(at.shape[1])], axis=1)
+
+
 def main(argv: list[str]) -> int:
     from kinestream.estimator.calibration import load_calibration
-    from kinestream.estimator.solve import SolveOptions, common_grid, solve_recording_arrays, window_slices
-    from kinestream.sources import load_recording
+    from kinestream.estimator.solve import SolveOptions, solve_recording_arrays, window_slices
 
     ap = argparse.ArgumentParser(prog="python -m kinestream.bench relorient",
                                  description=__doc__.split("\n")[0])
@@ -60,19 +84,19 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--calibration", type=Path, default=None)
     ap.add_argument("--windows", type=int, default=1)
     args = ap.parse_args(argv)
-    meta_path = args.recording / "meta.json"
-    if not meta_path.is_file():
-        ap.error(f"{meta_path} not found: this diagnosis needs a reference recording with its mountings")
-    t, acc, gyr = common_grid(load_recording(args.recording / "recording.kcap"))
+    try:
+        ref = ReferenceRecording(args.recording)
+    except FileNotFoundError as exc:
+        ap.error(str(exc))
     opts = SolveOptions()
+    t = ref.t
     n = window_slices(len(t), 1.0 / float(np.median(np.diff(t))), opts.window_s)[:args.windows][-1].stop
-    t, acc, gyr = t[:n], {s: a[:n] for s, a in acc.items()}, {s: g[:n] for s, g in gyr.items()}
     cal = load_calibration(args.calibration) if args.calibration is not None else None
-    res = solve_recording_arrays(t, acc, gyr, cal, opts)
+    res = solve_recording_arrays(t[:n], {s: a[:n] for s, a in ref.acc.items()},
+                                 {s: g[:n] for s, g in ref.gyr.items()}, cal, opts)
     R = {s: np.concatenate([w.R[s] for w in res.windows]) for s in res.windows[0].R}
-    M = mounting_frames(json.loads(meta_path.read_text()))
-    tt, at = read_angle_csv(args.recording / "truth.csv")
-    true = np.stack([np.interp(res.t_s, tt, at[:, i]) for i in range(at.shape[1])], axis=1)
+    M = ref.M
+    true = ref.true_angles_deg(res.t_s)
     print(f"{args.recording.name}, {res.t_s[-1] - res.t_s[0]:.0f} s, calibration "
           f"{args.calibration or 'self'}: estimated vs true relative IMU orientation, rotation vector in "
           f"the proximal segment's axes (deg)")
