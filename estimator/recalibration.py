@@ -64,7 +64,11 @@ class RecalibrationOptions:
         buffer_rate_hz: sample rate of the buffer (grid steps are decimated to it), Hz.
         min_moving_fraction: a buffer is used only when at least this fraction of it is movement.
         slip_check_s: period of the slip check during ordinary streaming (0: never), s.
-        max_angle_deg: a mounting frame turned by more than this is a changed mounting, deg.
+        max_angle_deg: a mounting frame turned by more than this (per segment kind: pelvis, thigh,
+            shank, foot) is a changed mounting, deg. The identification's own scatter on unchanged
+            mountings sets it: on the simulator thighs and shanks ≤ 1.0°, the pelvis up to 5.2°, the
+            feet up to 9.4°; a real knee's axes 2.3-4.2° between 10-15 s parts of one walk
+            (docs/recalibration.md).
         max_shift_m: a joint-centre vector changed by more than this (perpendicular to the flexion
             axis) is a changed mounting, m.
         max_rms_ratio / max_rms_excess_m_s2 / max_hinge_excess: quality gate of a re-identification
@@ -109,7 +113,7 @@ class RecalibrationOptions:
     buffer_rate_hz: float = 100.0
     min_moving_fraction: float = 0.6
     slip_check_s: float = 120.0
-    max_angle_deg: float = 15.0
+    max_angle_deg: tuple[float, float, float, float] = (15.0, 7.0, 7.0, 15.0)
     max_shift_m: float = 0.05
     max_rms_ratio: float = 1.5
     max_rms_excess_m_s2: float = 0.2
@@ -564,6 +568,13 @@ class MountingComparison:
     changed: frozenset[str] = frozenset()
     inconclusive: frozenset[str] = frozenset()  #: IMUs whose joints failed the quality gate
 
+    def beyond(self, opts: RecalibrationOptions, fraction: float) -> frozenset[str]:
+        """The conclusive IMUs whose frame turned or whose vectors shifted by more than ``fraction``
+        of the change thresholds (``max_angle_deg`` of the IMU's kind, ``max_shift_m``)."""
+        return frozenset(s for s, a in self.angle_deg.items() if s not in self.inconclusive and (
+            a > fraction * opts.max_angle_deg[segment_kind(s)]
+            or self.shift_m[s] > fraction * opts.max_shift_m))
+
 
 #: Joints (``init`` keys) each IMU belongs to.
 SEGMENT_JOINTS = {"pelvis": ("hip_r", "hip_l"), **{f"thigh_{s}": (f"hip_{s}", f"knee_{s}") for s in "rl"},
@@ -573,8 +584,13 @@ SEGMENT_JOINTS = {"pelvis": ("hip_r", "hip_l"), **{f"thigh_{s}": (f"hip_{s}", f"
 
 def plausible(seg: str, vectors: dict[str, np.ndarray], opts: RecalibrationOptions) -> bool:
     """Whether the joint-centre vectors of IMU ``seg`` are no longer than ``max_vector_m`` allows."""
-    kind = ("pelvis", "thigh", "shank", "foot").index(seg.split("_")[0])
-    return all(float(np.linalg.norm(vectors[n])) <= opts.max_vector_m[kind] for n in SEGMENT_VECTORS[seg])
+    return all(float(np.linalg.norm(vectors[n])) <= opts.max_vector_m[segment_kind(seg)]
+               for n in SEGMENT_VECTORS[seg])
+
+
+def segment_kind(seg: str) -> int:
+    """Index of an IMU's segment kind in the per-kind options: pelvis 0, thigh 1, shank 2, foot 3."""
+    return ("pelvis", "thigh", "shank", "foot").index(seg.split("_")[0])
 
 
 def quality_ok(new: dict[str, tuple[float, float]], ref: dict[str, tuple[float, float]], joint: str,
@@ -596,13 +612,13 @@ def compare_mountings(old_vectors: dict, old_axes: dict, old_up: np.ndarray, new
     """Which IMUs' mountings changed between ``old`` statics and re-identified ``new`` ones.
 
     Only ``segments`` not absent in ``new`` are compared. A segment is *changed* when its mounting
-    frame turned by more than ``max_angle_deg`` or one of its joint-centre vectors moved by more
+    frame turned by more than its kind's ``max_angle_deg`` or one of its joint-centre vectors moved by more
     than ``max_shift_m`` perpendicular to its flexion axis. With ``ref_quality`` (the reference
     identification's :attr:`Identified.quality`) a segment with a joint outside the quality gate
     is *inconclusive* instead (its figures are still reported).
     """
     out = MountingComparison()
-    changed, unsure = set(), set()
+    unsure = set()
     for seg in segments:
         if seg in new.absent:
             continue
@@ -619,10 +635,8 @@ def compare_mountings(old_vectors: dict, old_axes: dict, old_up: np.ndarray, new
         if not plausible(seg, new.vectors, opts) or (ref_quality is not None and not all(
                 quality_ok(new.quality, ref_quality, j, opts) for j in SEGMENT_JOINTS[seg])):
             unsure.add(seg)
-        elif ang > opts.max_angle_deg or shift > opts.max_shift_m:
-            changed.add(seg)
-    out.changed = frozenset(changed)
     out.inconclusive = frozenset(unsure)
+    out.changed = out.beyond(opts, 1.0)
     return out
 
 
@@ -637,4 +651,4 @@ def quality_score(q: dict[str, tuple[float, float]]) -> float:
 __all__ = ["HINGE_AXES", "SEGMENT_AXES", "SEGMENT_AXIS", "SEGMENT_JOINTS", "SEGMENT_VECTORS",
            "DonningDetector", "Identified", "MonitorTrip", "MountingComparison", "RecalibrationOptions",
            "SlipMonitor", "StepBuffer", "compare_mountings", "hinge_terms", "identify", "mounting_frame",
-           "plausible", "quality_ok", "quality_score", "suspects_of"]
+           "plausible", "quality_ok", "quality_score", "segment_kind", "suspects_of"]

@@ -1161,10 +1161,12 @@ class StreamingEstimator:
                   sorted(cmp.inconclusive))
         pending = self._pending
         if pending is None:
-            if cmp.changed:
+            # more than half a threshold is re-checked too: a buffer over a slip reads part of its turn
+            suspects = cmp.beyond(ro, 0.5)
+            if suspects:
                 log.warning("%s: mounting may have changed (%s); confirming on the next %.0f s of movement",
-                            ", ".join(sorted(cmp.changed)), self._describe(cmp, cmp.changed), ro.buffer_s)
-                self._pending, self._suspects, self._attempts = "slip", cmp.changed, 0
+                            ", ".join(sorted(suspects)), self._describe(cmp, suspects), ro.buffer_s)
+                self._pending, self._suspects, self._attempts = "slip", suspects, 0
                 self._rbuf.clear()
                 self._set_recal_flags(step.t_s)
             elif not cmp.inconclusive and recal.quality_score(idf.quality) < recal.quality_score(ref.quality):

@@ -29,6 +29,7 @@ from kinestream.estimator.recalibration import (
     hinge_terms,
     identify,
     mounting_frame,
+    segment_kind,
     suspects_of,
 )
 
@@ -168,10 +169,17 @@ def test_mounting_comparison_is_invariant_and_names_the_moved_imu(subject_static
         assert cmp.changed == frozenset({seg}), (seg, cmp.angle_deg)
         assert cmp.angle_deg[seg] == pytest.approx(deg, abs=1e-6)
         assert max(a for s, a in cmp.angle_deg.items() if s != seg) < 1e-6
-    # below the threshold: no change
+    # the threshold is per segment kind: 8 deg is a change for a thigh (7), not for a foot (15)
     Q = Rotation.from_rotvec(np.radians(8.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
-    v2, a2 = turned(vec, axes, "thigh_l", Q)
-    assert compare_mountings(vec, axes, up, as_identified(v2, a2, up), o).changed == frozenset()
+    for seg, changed in (("thigh_l", {"thigh_l"}), ("foot_l", set())):
+        v2, a2 = turned(vec, axes, seg, Q)
+        assert compare_mountings(vec, axes, up, as_identified(v2, a2, up), o).changed == changed, seg
+    # 4 deg on a shank: no change, but more than half its threshold (a check re-confirms that)
+    Q = Rotation.from_rotvec(np.radians(4.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    v2, a2 = turned(vec, axes, "shank_r", Q)
+    cmp = compare_mountings(vec, axes, up, as_identified(v2, a2, up), o)
+    assert cmp.changed == frozenset() and cmp.beyond(o, 0.5) == frozenset({"shank_r"})
+    assert cmp.beyond(o, 0.9) == frozenset()
     # a sensor moved 8 cm up the shank (no turn): the shift test
     v2 = dict(vec)
     k = axes["knee_r@shank_r"]
@@ -355,8 +363,8 @@ def test_reidentification_detects_the_slipped_thigh_only(slipped_walk_buffers):
     assert cmp.changed == frozenset({"thigh_r"}), cmp.angle_deg
     assert cmp.angle_deg["thigh_r"] == pytest.approx(25.0, abs=4.0)
     # the identification's own scatter on the unchanged mountings stays well below the threshold
-    others = [a for s, a in cmp.angle_deg.items() if s != "thigh_r"]
-    assert max(others) < 0.5 * o.max_angle_deg, cmp.angle_deg
+    others = {s: a for s, a in cmp.angle_deg.items() if s != "thigh_r"}
+    assert all(a < 0.5 * o.max_angle_deg[segment_kind(s)] for s, a in others.items()), cmp.angle_deg
     assert max(v for s, v in cmp.shift_m.items() if s != "thigh_r") < 0.5 * o.max_shift_m
     # and the re-identified thigh frame is the truth's turned by the slip (within the method's bias)
     vec, axes, up = truth_statics(res)
@@ -474,6 +482,26 @@ def test_slipped_thigh_sensor_is_recalibrated_alone():
     # the other IMUs kept their statics: the left leg is as accurate as before
     left = [i for i, c in enumerate(ANGLE_COLUMNS) if c.endswith("_l")]
     assert np.all(after[left] < before[left] + 1.0), (before, after)
+
+
+@pytest.mark.slow
+def test_a_slip_below_the_monitor_is_found_by_the_periodic_check():
+    from kinestream.estimator.streaming import StreamingOptions
+    from kinestream.sim import simulate, to_recording
+    from kinestream.sim.simulator import Slip
+    from kinestream.sources import ArraySource
+
+    # a 10 deg thigh slip does not trip the monitor; the periodic check at 165 s spans it and reads
+    # part of the turn (4.6 deg, more than half the thigh's 7 deg), the next buffer confirms it
+    t_slip = 150.0
+    res = simulate("treadmill", 260.0, seed=3, slips=(Slip("thigh_r", t_slip, math.radians(10.0)),))
+    est, pl, t, A, obs = _run(ArraySource(to_recording(res)), StreamingOptions())
+    h = est.recalibration_health()
+    assert h["recalibrations"] == 1 and h["monitor_trips"] == 0, h
+    last = h["last"]
+    assert last["reason"] == "slip" and last["segments"] == ["thigh_r"]
+    assert last["angle_deg"]["thigh_r"] == pytest.approx(10.0, abs=2.0)
+    assert t_slip < last["t_s"] < t_slip + 90.0
 
 
 @pytest.mark.slow
