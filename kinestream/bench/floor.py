@@ -19,14 +19,12 @@ left out, default 10: the standing start).
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from kinestream.bench import DEFAULT_RECORDING
-from kinestream.bench.relorient import ReferenceRecording, relative_error_deg
-from kinestream.conventions import JOINTS, Joint, joint_rotation, joint_slice
+from kinestream.bench.relorient import parse_reference, per_joint, relative_error_deg
+from kinestream.conventions import Joint, joint_rotation
 
 
 def integrate_gyro(gyr: np.ndarray, dt_s: float) -> np.ndarray:
@@ -67,28 +65,20 @@ def floor_residuals_deg(R_prox: np.ndarray, R_dist: np.ndarray, M_prox: np.ndarr
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m kinestream.bench floor", description=__doc__.split("\n")[0])
-    ap.add_argument("--recording", type=Path, default=DEFAULT_RECORDING)
     ap.add_argument("--window-s", type=float, default=1.1)
     ap.add_argument("--skip-s", type=float, default=10.0)
-    args = ap.parse_args(argv)
-    try:
-        ref = ReferenceRecording(args.recording)
-    except FileNotFoundError as exc:
-        ap.error(str(exc))
+    args, ref = parse_reference(ap, argv)
     keep = ref.t >= ref.t[0] + args.skip_s
     t = ref.t[keep]
     dt = float(np.median(np.diff(t)))
     R = {seg: integrate_gyro(g[keep], dt) for seg, g in ref.gyr.items()}
-    M = ref.M
     true = ref.true_angles_deg(t)
     window = max(2, int(round(args.window_s / dt)))
     print(f"{ref.name}: gyro-only relative orientation over {window * dt:.2f} s windows, "
           f"detrended, against the truth: sd of the error rotation vector in the proximal segment's "
           f"axes (deg)")
     print(f"{'joint':8s} {'x':>5s} {'y':>5s} {'z':>5s}")
-    for j in JOINTS:
-        e = floor_residuals_deg(R[j.proximal], R[j.distal], M[j.proximal], M[j.distal],
-                                true[:, joint_slice(j)], j, window)
+    for j, e in per_joint(lambda *a: floor_residuals_deg(*a, window), R, ref.M, true):
         sd = e.std(axis=0)
         print(f"{j.key:8s} {sd[0]:5.2f} {sd[1]:5.2f} {sd[2]:5.2f}")
     return 0

@@ -74,20 +74,34 @@ class ReferenceRecording:
         return np.stack([np.interp(t, tt, at[:, i]) for i in range(at.shape[1])], axis=1)
 
 
+def per_joint(error, R: dict[str, np.ndarray], M: dict[str, np.ndarray], true_deg: np.ndarray):
+    """Yield (joint, ``error(R_prox, R_dist, M_prox, M_dist, true_deg_of_joint, joint)``) for every
+    joint: R segment -> (N, 3, 3) IMU orientations, M the true mounting frames, ``true_deg`` (N, 18)."""
+    for j in JOINTS:
+        yield j, error(R[j.proximal], R[j.distal], M[j.proximal], M[j.distal], true_deg[:, joint_slice(j)], j)
+
+
+def parse_reference(ap: argparse.ArgumentParser, argv: list[str]) -> tuple[argparse.Namespace,
+                                                                           ReferenceRecording]:
+    """Parse ``argv`` with ``ap`` plus ``--recording DIR`` and read that reference recording (a
+    usage error when it has no mountings)."""
+    ap.add_argument("--recording", type=Path, default=DEFAULT_RECORDING)
+    args = ap.parse_args(argv)
+    try:
+        return args, ReferenceRecording(args.recording)
+    except FileNotFoundError as exc:
+        ap.error(str(exc))
+
+
 def main(argv: list[str]) -> int:
     from kinestream.estimator.calibration import load_calibration
     from kinestream.estimator.solve import SolveOptions, solve_recording_arrays, window_slices
 
     ap = argparse.ArgumentParser(prog="python -m kinestream.bench relorient",
                                  description=__doc__.split("\n")[0])
-    ap.add_argument("--recording", type=Path, default=DEFAULT_RECORDING)
     ap.add_argument("--calibration", type=Path, default=None)
     ap.add_argument("--windows", type=int, default=1)
-    args = ap.parse_args(argv)
-    try:
-        ref = ReferenceRecording(args.recording)
-    except FileNotFoundError as exc:
-        ap.error(str(exc))
+    args, ref = parse_reference(ap, argv)
     opts = SolveOptions()
     t = ref.t
     n = window_slices(len(t), 1.0 / float(np.median(np.diff(t))), opts.window_s)[:args.windows][-1].stop
@@ -95,15 +109,12 @@ def main(argv: list[str]) -> int:
     res = solve_recording_arrays(t[:n], {s: a[:n] for s, a in ref.acc.items()},
                                  {s: g[:n] for s, g in ref.gyr.items()}, cal, opts)
     R = {s: np.concatenate([w.R[s] for w in res.windows]) for s in res.windows[0].R}
-    M = ref.M
     true = ref.true_angles_deg(res.t_s)
     print(f"{args.recording.name}, {res.t_s[-1] - res.t_s[0]:.0f} s, calibration "
           f"{args.calibration or 'self'}: estimated vs true relative IMU orientation, rotation vector in "
           f"the proximal segment's axes (deg)")
     print(f"{'joint':8s} {'mean x':>7s} {'y':>6s} {'z':>6s}   {'sd x':>5s} {'y':>5s} {'z':>5s}")
-    for j in JOINTS:
-        e = relative_error_deg(R[j.proximal], R[j.distal], M[j.proximal], M[j.distal],
-                               true[:, joint_slice(j)], j)
+    for j, e in per_joint(relative_error_deg, R, ref.M, true):
         m, sd = e.mean(axis=0), e.std(axis=0)
         print(f"{j.key:8s} {m[0]:7.1f} {m[1]:6.1f} {m[2]:6.1f}   {sd[0]:5.1f} {sd[1]:5.1f} {sd[2]:5.1f}")
     return 0

@@ -448,19 +448,25 @@ def test_redonning_is_detected_and_recalibrated():
     assert np.nanmax(after) < 4.0, after
 
 
-@pytest.mark.slow
-def test_slipped_thigh_sensor_is_recalibrated_alone():
+def _run_slip(segment: str, t_slip: float, angle_deg: float, duration_s: float):
+    """A simulated treadmill walk (seed 3) whose ``segment`` IMU slips at ``t_slip``, streamed with
+    the default options: (simulation, refined times, angles, observability, recalibration health)."""
     from kinestream.estimator.streaming import StreamingOptions
     from kinestream.sim import simulate, to_recording
     from kinestream.sim.simulator import Slip
     from kinestream.sources import ArraySource
 
+    res = simulate("treadmill", duration_s, seed=3, slips=(Slip(segment, t_slip, math.radians(angle_deg)),))
+    est, pl, t, A, obs = _run(ArraySource(to_recording(res)), StreamingOptions())
+    return res, t, A, obs, est.recalibration_health()
+
+
+@pytest.mark.slow
+def test_slipped_thigh_sensor_is_recalibrated_alone():
     t_slip = 60.0
     # the hinge-residual monitor trips a few seconds after the slip (the periodic check would come
     # at 150 s), the check on the following 30 s buffer confirms it, applied check_delay_s (15 s) later
-    res = simulate("treadmill", 180.0, seed=3, slips=(Slip("thigh_r", t_slip, math.radians(25.0)),))
-    est, pl, t, A, obs = _run(ArraySource(to_recording(res)), StreamingOptions())
-    h = est.recalibration_health()
+    res, t, A, obs, h = _run_slip("thigh_r", t_slip, 25.0, 180.0)
     assert h["recalibrations"] == 1, h
     assert h["monitor_trips"] == 1 and h["last_trip"]["segments"] == ["thigh_r"], h
     t_trip = h["last_trip"]["t_s"]
@@ -486,17 +492,10 @@ def test_slipped_thigh_sensor_is_recalibrated_alone():
 
 @pytest.mark.slow
 def test_a_slip_below_the_monitor_is_found_by_the_periodic_check():
-    from kinestream.estimator.streaming import StreamingOptions
-    from kinestream.sim import simulate, to_recording
-    from kinestream.sim.simulator import Slip
-    from kinestream.sources import ArraySource
-
     # a 10 deg thigh slip does not trip the monitor; the periodic check at 165 s spans it and reads
     # part of the turn (4.6 deg, more than half the thigh's 7 deg), the next buffer confirms it
     t_slip = 150.0
-    res = simulate("treadmill", 260.0, seed=3, slips=(Slip("thigh_r", t_slip, math.radians(10.0)),))
-    est, pl, t, A, obs = _run(ArraySource(to_recording(res)), StreamingOptions())
-    h = est.recalibration_health()
+    *_, h = _run_slip("thigh_r", t_slip, 10.0, 260.0)
     assert h["recalibrations"] == 1 and h["monitor_trips"] == 0, h
     last = h["last"]
     assert last["reason"] == "slip" and last["segments"] == ["thigh_r"]
