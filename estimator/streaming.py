@@ -1169,8 +1169,11 @@ class StreamingEstimator:
                 self._pending, self._suspects, self._attempts = "slip", suspects, 0
                 self._rbuf.clear()
                 self._set_recal_flags(step.t_s)
-            elif not cmp.inconclusive and recal.quality_score(idf.quality) < recal.quality_score(ref.quality):
-                self._ref_ident = idf  # a cleaner identification of the same mountings
+            elif (not cmp.inconclusive and not cmp.beyond(ro, 0.25)
+                  and recal.quality_score(idf.quality) < recal.quality_score(ref.quality)):
+                # a cleaner identification of the same mountings; a reading part of the way to a
+                # new mounting (a buffer over a slip) would hide the rest of the turn from later checks
+                self._ref_ident = idf
             return []
         self._attempts += 1
         if pending == "slip":
@@ -1198,6 +1201,10 @@ class StreamingEstimator:
             return []
         if not changed:
             log.info("%s check at %.1f s: mountings unchanged", pending, step.t_s)
+            if not cmp.inconclusive:
+                # its buffer lies wholly after the suspicion: the reference from now on, so that a
+                # turn below the thresholds (left uncorrected) is not suspected again at every check
+                self._ref_ident = idf
             self._set_recal_flags(step.t_s)
             return []
         return self._recalibrate(step, idf, changed, pending, cmp)
