@@ -71,6 +71,12 @@ class RecalibrationOptions:
             (docs/recalibration.md).
         max_shift_m: a joint-centre vector changed by more than this (perpendicular to the flexion
             axis) is a changed mounting, m.
+        recheck_fraction: a periodic check that finds an IMU beyond this fraction of its thresholds
+            (but not beyond them) is confirmed on a fresh buffer all the same: a buffer over a slip
+            reads only part of the turn.
+        reference_fraction: a better-fitting identification replaces the reference only when every
+            IMU is within this fraction of its thresholds (one part of the way to a new mounting
+            would hide the rest of the turn from later checks).
         max_rms_ratio / max_rms_excess_m_s2 / max_hinge_excess: quality gate of a re-identification
             against the reference one, per joint: residual RMS of the joint-centre fit at most
             ``ratio * reference + excess`` and hinge ratio (second/first singular value of the
@@ -115,6 +121,8 @@ class RecalibrationOptions:
     slip_check_s: float = 120.0
     max_angle_deg: tuple[float, float, float, float] = (15.0, 7.0, 7.0, 15.0)
     max_shift_m: float = 0.05
+    recheck_fraction: float = 0.5
+    reference_fraction: float = 0.25
     max_rms_ratio: float = 1.5
     max_rms_excess_m_s2: float = 0.2
     max_hinge_excess: float = 0.1

@@ -1161,19 +1161,16 @@ class StreamingEstimator:
                   sorted(cmp.inconclusive))
         pending = self._pending
         if pending is None:
-            # more than half a threshold is re-checked too: a buffer over a slip reads part of its turn
-            suspects = cmp.beyond(ro, 0.5)
+            suspects = cmp.beyond(ro, ro.recheck_fraction)
             if suspects:
                 log.warning("%s: mounting may have changed (%s); confirming on the next %.0f s of movement",
                             ", ".join(sorted(suspects)), self._describe(cmp, suspects), ro.buffer_s)
                 self._pending, self._suspects, self._attempts = "slip", suspects, 0
                 self._rbuf.clear()
                 self._set_recal_flags(step.t_s)
-            elif (not cmp.inconclusive and not cmp.beyond(ro, 0.25)
+            elif (not cmp.inconclusive and not cmp.beyond(ro, ro.reference_fraction)
                   and recal.quality_score(idf.quality) < recal.quality_score(ref.quality)):
-                # a cleaner identification of the same mountings; a reading part of the way to a
-                # new mounting (a buffer over a slip) would hide the rest of the turn from later checks
-                self._ref_ident = idf
+                self._ref_ident = idf  # a cleaner identification of the same mountings
             return []
         self._attempts += 1
         if pending == "slip":
