@@ -15,12 +15,12 @@ IMU). Output is :class:`~kinestream.records.JointAngles` in two stages:
 Phases (:class:`~kinestream.records.CalibrationState`):
 
 1. **warm-up** (state ``none``, no angles yet): ``init_s`` (with known statics) or ``selfcal_s``
-   (self-calibration) seconds are buffered, then :func:`kinestream.estimator.init.initialise` aligns
-   the IMU headings and, without known statics, identifies the IMU→joint vectors and hinge axes in
-   batch from that buffer, and the offline solve's batch LM
-   (:func:`~kinestream.estimator.solve.solve_window`) refines both over the same buffer
-   (``warmup_refine``). This runs on a background thread; streaming starts ``warmup_refine_wait``
-   warm-up lengths after the buffer and catches up the steps that arrived meanwhile.
+   (self-calibration) seconds are buffered, then :func:`~kinestream.estimator.warmup.identify_warmup`
+   aligns the IMU headings and, without known statics, identifies the IMU→joint vectors and hinge
+   axes in batch from that buffer, and refines both by the offline solve's batch LM over the same
+   buffer (``warmup_refine``). This runs on a background thread; streaming starts
+   ``warmup_refine_wait`` warm-up lengths after the buffer and catches up the steps that arrived
+   meanwhile.
 2. **streaming**: a GTSAM ``IncrementalFixedLagSmoother`` (iSAM2 with marginalisation) runs on
    keyframes (``keyframe_rate_hz``) with the estimator's builders
    (:func:`~kinestream.estimator.bodymodel.add_imu_factor`,
@@ -47,6 +47,9 @@ keyframes factors) on every update, iSAM2 only the new factors and the variables
 point moved more than ``relinearize_threshold``. Measured figures are printed by
 ``python -m kinestream.bench pipeline``.
 
+Hip rotation's slow part is held by :mod:`kinestream.estimator.hip_rotation`; the settings are
+:class:`~kinestream.estimator.streaming_options.StreamingOptions`.
+
 Quality: ``std_deg`` is the marginal standard deviation of each angle from the joint marginal
 covariance of the proximal and distal IMU rotations (the smoother's window linearised at its
 estimate, all other variables eliminated, recomputed every ``quality_every_s``), mapped through the
@@ -65,7 +68,7 @@ import copy
 import logging
 import math
 import threading
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -76,7 +79,6 @@ from kinestream.estimator import frames, init, so3
 from kinestream.estimator import keys as K
 from kinestream.estimator import recalibration as recal
 from kinestream.estimator.bodymodel import (
-    ModelOptions,
     StaticPriors,
     WindowData,
     add_gauge,
@@ -86,176 +88,33 @@ from kinestream.estimator.bodymodel import (
     chain_positions,
     used_axes,
 )
+from kinestream.estimator.hip_rotation import HipRotationAnchor, hip_rotation_factor, hip_rotation_rad
 from kinestream.estimator.keyframes import preintegrate
-from kinestream.estimator.noise import NoiseParams, diag, iso, preintegration_params
+from kinestream.estimator.noise import diag, iso, preintegration_params
 from kinestream.estimator.solve import (
     PELVIS_LINE_TOL_DEG,
-    SolveOptions,
     Statics,
-    priors_from_statics,
-    solve_window,
 )
-from kinestream.records import CalibrationState, JointAngles
+from kinestream.estimator.streaming_options import StreamingOptions
+from kinestream.estimator.warmup import (
+    KNEE_HINGE_MAX_RATIO,
+    WarmupData,
+    WarmupFit,
+    WarmupJob,
+    carried_axes,
+    held_axis_sigma,
+    identify_warmup,
+    knee_fits,
+    steps_per_keyframe,
+    warmup_data,
+    warmup_slice,
+)
+from kinestream.records import CalibrationState, GridStep, JointAngles
 
 log = logging.getLogger(__name__)
 
 _NSEG = len(SEGMENTS)
 _SEG_INDEX = {s: i for i, s in enumerate(SEGMENTS)}
-
-
-@dataclass(frozen=True)
-class StreamingOptions:
-    """Settings of the streaming estimator (times in s on the output time base).
-
-    Attributes:
-        keyframe_rate_hz: keyframes per second; the grid steps per keyframe are set from the
-            measured grid rate at the end of the warm-up (200 Hz: 40 steps, 100 Hz: 20). With
-            ``lag_s`` 4 s at 5 keyframes/s the window holds as many keyframes as 2 s at 10/s (same
-            cost) but spans twice the time, and the pelvis-thigh relative heading is better
-            determined (calibrated s01-treadmill refined hip adduction 2.01 -> 1.83 deg, its
-            difference to the offline solve 1.71 -> 1.17 deg; the solve uses 5 keyframes/s too).
-        live_rate_hz: live outputs per second (every n-th grid step, n from the grid rate).
-        lag_s: fixed-lag window; refined angles leave it between about ``lag_s -
-            marginalize_every_s`` and ``lag_s`` plus one keyframe interval after their time (a block
-            leaves once its first keyframe is older than ``lag_s``; the checks run at keyframes).
-        marginalize_every_s: keyframes are marginalised in blocks of this length (their keys share
-            one timestamp): with iSAM2 a marginalisation re-eliminates the whole window (the oldest
-            keyframe sits at the far end of the chain), so it is done once per block, not per keyframe.
-        init_s: warm-up buffer when vectors and axes are known (heading alignment and the batch
-            refinement of the relative headings). The longer, the better the headings the stream
-            starts from and keeps (the hip-rotation anchor holds their level): calibrated, refined
-            hip adduction 5 s -> 15 s: s01-treadmill 1.53 -> 1.48, s02-treadmill 1.92 -> 1.78,
-            s01-home 0.92 -> 0.80 deg (30 s: 1.43 / 1.78 / 0.79, but ankle dorsiflexion +0.05 and
-            s02 hip flexion +0.12).
-        init_unrefined_s: with known statics and no batch refinement (``warmup_refine`` off, an IMU
-            absent, a knee that fails the model fit), the heading alignment uses only the buffer's
-            last this many seconds (:meth:`StreamingEstimator._aligned_on_tail`).
-        selfcal_s: warm-up buffer for a self-calibration (batch identification of vectors and axes).
-            A longer one is less likely to place a knee centre centimetres along its axis (see
-            docs/accuracy.md): refined, simulated 10-minute home walk (seed 11) 30 s -> 45 s:
-            0.79/0.79/0.84/0.52/0.58 -> 0.30/0.59/0.78/0.35/0.57 deg hip flexion/adduction/rotation/
-            knee/ankle (seed 12 and the shared recordings within 0.05).
-        min_motion_s: the warm-up also needs this much movement (a leg IMU turning faster than
-            ``motion_rate_rad_s``): headings and joint vectors are not observable while standing.
-        motion_rate_rad_s: rate threshold of "movement", rad/s.
-        max_warmup_s: the warm-up buffer slides beyond this length while the subject keeps still.
-        warmup_refine: refine the warm-up's identification by the offline solve's batch LM over the
-            warm-up buffer (:func:`~kinestream.estimator.solve.solve_window`: the same factors, all
-            keyframes at once) before streaming from it. The algebraic identification alone left
-            relative headings 10-15 deg off on s02 and self-calibrated vectors the fixed-lag window
-            corrects only slowly (measured, relative RMSE hip flexion / adduction / rotation, before
-            -> after: calibrated s02-treadmill 2.02/4.59/3.50 -> 1.21/2.28/1.53, self-calibrated
-            s01-treadmill 3.22/5.15/5.10 -> 1.54/2.08/1.23). Skipped when an IMU is absent or a knee
-            fails the model fit (the solve needs all seven, on a model they fit).
-        warmup_refine_wait: the refinement runs on a background thread; streaming starts this many
-            warm-up lengths of data after the buffer ended, waiting for the thread only if it is not
-            done by then (a replay at full speed always waits there, so results do not depend on the
-            machine's speed; live, the thread has that long: 5 s buffer 1.4-6.6 s of CPU, 30 s buffer
-            37-48 s on a 2-core machine shared with two other heavy jobs, less on a quiet one). The
-            steps that arrived meanwhile are caught up.
-        realtime: the steps arrive in real time (live ports, a paced replay): after the warm-up the
-            buffered steps are then caught up ``catchup_steps`` per incoming step (bounded work per
-            step: a watchdog or the serial queues never see one long stall); otherwise (a replay as
-            fast as possible, offline use) at once. A property of the run, not of the machine, so
-            replays give the same records however loaded the machine is.
-        catchup_steps: grid steps processed per incoming step while catching up in real time.
-        hip_drift: run the streaming hip I/E drift mechanism (:class:`HipRotationAnchor` + soft factor).
-        hip_drift_window_s / hip_drift_threshold_deg_s: window (s) and slope threshold (deg/s, the
-            offline solve's value) of the residual-drift monitor reported in health.
-        hip_drift_sigma_deg: sigma of the soft hip-rotation prior on every keyframe, deg.
-        converge_s: streaming time after which a self-calibration counts as ``calibrated``.
-        relinearize_threshold: iSAM2 relinearisation threshold (tangent-space units).
-        relinearize_skip: iSAM2 relinearisation check every this many updates.
-        extra_iterations: additional iSAM2 updates (no new factors) per keyframe.
-        quality_every_s: period of the marginal-covariance computation.
-        observability_s: window of the observability test.
-        observability_ratio: second/first singular value below which a hip/ankle is called 1-DOF.
-        pose_prior_tilt_sigma / pose_prior_heading_sigma: re-anchor priors on IMU rotations, rad.
-        pose_prior_position_sigma: re-anchor prior on IMU positions, m.
-        velocity_prior_sigma: re-anchor prior on IMU velocities, m/s.
-        velocity_gauge_sigma: per-keyframe zero-mean prior on the pelvis velocity, m/s (weak; keeps
-            the common-velocity gauge conditioned over a long run).
-        position_gauge_sigma: per-keyframe prior on the pelvis position at its predicted value, m
-            (weak). The body's absolute position is a gauge: without it only the anchor keyframe
-            fixes it, its variance grows with the cube of the time since, and after ~40 s of a 2 s
-            window iSAM2's Cholesky factorisation fails ("indeterminate system"; measured on every
-            recording, the period shrinking with a longer lag).
-        entry_tilt_sigma / entry_heading_sigma (rad), entry_position_sigma (m),
-        entry_velocity_sigma (m/s): priors on a segment at the keyframe its data return (or first
-            arrive), around the initial guess; the joint factors and the following preintegration
-            factors then place it.
-        model: graph structure and noise (shared with the offline solve).
-        recal: donning / doffing / slip detection and re-calibration
-            (:class:`~kinestream.estimator.recalibration.RecalibrationOptions`).
-    """
-
-    keyframe_rate_hz: float = 5.0
-    lag_s: float = 4.0
-    marginalize_every_s: float = 2.0
-    init_s: float = 15.0
-    init_unrefined_s: float = 5.0
-    selfcal_s: float = 45.0
-    min_motion_s: float = 3.0
-    motion_rate_rad_s: float = 1.0
-    max_warmup_s: float = 120.0
-    warmup_refine: bool = True
-    warmup_refine_wait: float = 1.0
-    realtime: bool = False
-    catchup_steps: int = 4
-    converge_s: float = 120.0
-    hip_drift: bool = True
-    hip_drift_window_s: float = 30.0
-    hip_drift_threshold_deg_s: float = 0.05
-    hip_drift_sigma_deg: float = 8.0
-    live_rate_hz: float = 100.0
-    relinearize_threshold: float = 0.2
-    relinearize_skip: int = 10
-    extra_iterations: int = 0
-    quality_every_s: float = 5.0
-    observability_s: float = 2.0
-    observability_ratio: float = 0.25
-    pose_prior_tilt_sigma: float = 0.02
-    pose_prior_heading_sigma: float = 0.02
-    pose_prior_position_sigma: float = 0.02
-    velocity_prior_sigma: float = 0.3
-    velocity_gauge_sigma: float = 2.0
-    position_gauge_sigma: float = 1.0
-    entry_tilt_sigma: float = 0.1
-    entry_heading_sigma: float = 0.5
-    entry_position_sigma: float = 0.1
-    entry_velocity_sigma: float = 1.0
-    model: ModelOptions = field(default_factory=ModelOptions)
-    recal: recal.RecalibrationOptions = field(default_factory=recal.RecalibrationOptions)
-
-    def __post_init__(self) -> None:
-        if not self.lag_s >= self.marginalize_every_s > 0:
-            raise ValueError(f"lag {self.lag_s} s: the fixed-lag window must be at least one marginalisation "
-                             f"block ({self.marginalize_every_s} s) long, or keyframes leave it before they "
-                             f"are estimated; use a lag of {self.marginalize_every_s} s or more")
-
-
-@dataclass
-class GridStep:
-    """One step of the common grid (all seven IMUs at one pelvis sample time).
-
-    Attributes:
-        t_s: output time, s.
-        acc: (7, 3) specific force, IMU frames, m/s² (SEGMENTS order).
-        gyr: (7, 3) raw angular rate, IMU frames, rad/s.
-        R_fused: (7, 3, 3) streaming fusion orientation IMU→nav (heading arbitrary per IMU).
-        gyr_bias: (7, 3) fusion gyro bias, rad/s.
-        arrival_s: monotonic time the step became available (for latency figures), s.
-        missing: segments without a measurement at this step (silent, or absent from the start):
-            their rows are placeholders, never used; the joints they belong to are NaN.
-    """
-
-    t_s: float
-    acc: np.ndarray
-    gyr: np.ndarray
-    R_fused: np.ndarray
-    gyr_bias: np.ndarray
-    arrival_s: float = math.nan
-    missing: tuple[str, ...] = ()
 
 
 # ------------------------------------------------------------------------------------ angle helpers
@@ -309,9 +168,6 @@ def _jointed(present: frozenset[str]) -> frozenset[str]:
     return frozenset(out)
 
 
-#: Fraction of the warm-up a segment may miss and still be identified (its gaps are bridged).
-_WARMUP_MISSING_MAX = 0.1
-
 
 def angles_deg(R_seg: np.ndarray, M: np.ndarray) -> np.ndarray:
     """(N, 18) joint angles, degrees, conventions.md order and signs.
@@ -362,153 +218,6 @@ def _project_so3(R: np.ndarray) -> np.ndarray:
     return U @ D @ Vt
 
 
-# ------------------------------------------------------------------------------------ hip I/E drift
-def hip_rotation_rad(R_pelvis: np.ndarray, R_thigh: np.ndarray, M_pelvis: np.ndarray, M_thigh: np.ndarray,
-                     sign: float) -> float:
-    """Clinical hip rotation (rad) from IMU orientations and anatomical frames (c of R = Rx Ry Rz)."""
-    return _rotation_of(_hip_rel(R_pelvis, R_thigh, M_pelvis, M_thigh), sign)
-
-
-def _hip_rel(R_pelvis, R_thigh, M_pelvis, M_thigh) -> np.ndarray:
-    """Femur anatomical frame in the pelvis anatomical frame, (3, 3)."""
-    return (R_pelvis @ M_pelvis).T @ (R_thigh @ M_thigh)
-
-
-def _rotation_of(rel: np.ndarray, sign: float) -> float:
-    """Clinical rotation (rad): ``sign`` times c of ``rel = Rx(a) Ry(b) Rz(c)``."""
-    return sign * math.atan2(-rel[0, 1], rel[0, 0])
-
-
-def hip_rotation_factor(key_pelvis: int, key_thigh: int, M_pelvis: np.ndarray, M_thigh: np.ndarray,
-                        sign: float, target_rad: float, sigma_rad: float) -> gtsam.CustomFactor:
-    """Soft prior (dim 1, rad) pulling the clinical hip rotation at one keyframe toward ``target_rad``.
-
-    Keys: pelvis and thigh IMU poses (Pose3). The residual depends on the rotations only; Jacobians
-    are analytic, for right (body-frame) perturbations ``R Exp(w)`` of each rotation.
-    """
-    Mp, Mt = np.array(M_pelvis), np.array(M_thigh)
-
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        Rp = values.atPose3(this.keys()[0]).rotation().matrix()
-        Rt = values.atPose3(this.keys()[1]).rotation().matrix()
-        rel = _hip_rel(Rp, Rt, Mp, Mt)
-        d = _rotation_of(rel, sign) - target_rad
-        e = math.atan2(math.sin(d), math.cos(d))
-        if jacobians is not None:
-            # psi = atan2(-r01, r00): d psi = (r01 d r00 - r00 d r01) / (r00² + r01²)
-            g = np.array([rel[0, 1], -rel[0, 0]]) * (sign / (rel[0, 0] ** 2 + rel[0, 1] ** 2))
-            # thigh: d rel = rel [Mt^T w]x, so row 0 changes by r0 × u
-            r0 = rel[0]
-            d_thigh = np.array([[0.0, -r0[2], r0[1]], [r0[2], 0.0, -r0[0]]])  # rows 0, 1 of [r0]x
-            # pelvis: d rel = -[Mp^T w]x rel, so d rel[0, j] = u2 rel[1, j] - u1 rel[2, j]
-            d_pelvis = np.array([[0.0, -rel[2, 0], rel[1, 0]], [0.0, -rel[2, 1], rel[1, 1]]])
-            jacobians[0] = np.hstack([g @ d_pelvis @ Mp.T, np.zeros(3)]).reshape(1, 6)
-            jacobians[1] = np.hstack([g @ d_thigh @ Mt.T, np.zeros(3)]).reshape(1, 6)
-        return np.array([e])
-
-    return gtsam.CustomFactor(iso(1, sigma_rad), [key_pelvis, key_thigh], error)
-
-
-class HipRotationAnchor:
-    """Streaming replacement of the batch hip I/E drift heuristic (model.md §10.3).
-
-    Hip internal/external rotation is the heading of the leg relative to the pelvis about the femur:
-    without a magnetometer nothing but the loose hip hinge observes its slow part, so left alone it
-    random-walks (several degrees per second on simulated home walking). Its long-run mean, on the
-    other hand, does not change while the mountings stay put. The anchor keeps, per side, the running
-    mean of the refined hip rotation since the last (re)calibration (one value per refined keyframe;
-    a sum and a count, so bounded however long it runs) as :attr:`target_deg`, and the estimator adds
-    a :func:`hip_rotation_factor` soft prior toward it on every keyframe once ``min_s`` of values
-    are in: the slow component is held, ordinary within-stride rotation passes (sigma of several
-    degrees per keyframe).
-
-    For health it also fits a least-squares line over the last ``window_s`` seconds:
-    :attr:`slope_deg_s` (the residual drift) and :attr:`drifting` (``|slope|`` above
-    ``threshold_deg_s``, counted in :attr:`triggers` on each rise).
-    """
-
-    def __init__(self, window_s: float = 30.0, threshold_deg_s: float = 0.05, min_s: float = 3.0,
-                 fit_min_s: float = 10.0) -> None:
-        self.window_s, self.threshold, self.min_s = float(window_s), float(threshold_deg_s), float(min_s)
-        self.fit_min_s = min(float(fit_min_s), self.window_s)  # shortest span the trend is fitted over, s
-        self._t = {s: collections.deque() for s in ("r", "l")}
-        self._v = {s: collections.deque() for s in ("r", "l")}
-        self._sum = {"r": 0.0, "l": 0.0}
-        self._n = {"r": 0, "l": 0}
-        self._t0 = {"r": math.nan, "l": math.nan}
-        self.slope_deg_s = {"r": math.nan, "l": math.nan}
-        self.drifting = {"r": False, "l": False}
-        self.target_deg = {"r": math.nan, "l": math.nan}
-        self.triggers = 0
-
-    def active(self, side: str) -> bool:
-        """Whether the estimator should pull ``side``'s hip rotation toward :attr:`target_deg`."""
-        return math.isfinite(self.target_deg[side])
-
-    def push(self, t_s: float, ie_deg: dict[str, float]) -> None:
-        for side, v in ie_deg.items():
-            if not math.isfinite(v):
-                continue
-            tq, vq = self._t[side], self._v[side]
-            if vq:  # unwrap against the previous value
-                v = vq[-1] + (v - vq[-1] + 180.0) % 360.0 - 180.0
-            if not self._n[side]:
-                self._t0[side] = t_s
-            self._sum[side] += v
-            self._n[side] += 1
-            if t_s - self._t0[side] >= self.min_s:
-                self.target_deg[side] = self._sum[side] / self._n[side]
-            tq.append(t_s)
-            vq.append(v)
-            while tq and tq[0] < t_s - self.window_s:
-                tq.popleft()
-                vq.popleft()
-            if tq[-1] - tq[0] < self.fit_min_s:
-                continue
-            m = float(np.polyfit(np.asarray(tq) - tq[0], np.asarray(vq), 1)[0])
-            self.slope_deg_s[side] = m
-            was = self.drifting[side]
-            self.drifting[side] = abs(m) > self.threshold
-            if self.drifting[side] and not was:
-                self.triggers += 1
-
-    def summary(self) -> dict:
-        """Health view (JSON-safe, None for not yet known): target (deg) and residual slope (deg/s) per
-        side, and the count of drift episodes."""
-        def clean(d: dict[str, float]) -> dict[str, float | None]:
-            return {k: (round(v, 4) if math.isfinite(v) else None) for k, v in d.items()}
-
-        return {"target_deg": clean(self.target_deg), "slope_deg_s": clean(self.slope_deg_s),
-                "drift_episodes": self.triggers}
-
-
-#: A knee whose relative angular velocity (distal IMU frame, over the warm-up) has a second singular
-#: value above this fraction of the first does not move like a hinge. Measured over the 30 s
-#: self-calibration warm-up: 0.12-0.20 on the simulated treadmill and home walks (soft-tissue motion
-#: included); 0.69-0.71 on the qmt full-body recording, whose knees fail an orientation-free hinge
-#: test as badly as a left thigh paired with a right shank.
-KNEE_HINGE_MAX_RATIO = 0.4
-
-
-def held_axis_sigma(name: str, nz: NoiseParams) -> float:
-    """Prior sigma (rad) of a calibrated, or batch-refined, hinge axis in the smoother.
-
-    The knee axes get the looser ``axis_prior_sigma_calibrated``: the gait takes them toward its
-    functional axis, and starting there keeps the thigh frames and the hip adduction offsets from
-    drifting over the first minute (see :meth:`StreamingEstimator._identify_warmup`). The ankle
-    axes are the x axes of the ankles' shank frames and the ankle angles turn with their errors;
-    they keep the solve's ``axis_prior_sigma_hinge_calibrated`` (simulated subject 204, seed 1204:
-    ankle dorsiflexion 1.24 with the looser prior against 0.68 in the offline solve).
-    """
-    ankle = K.AXES[name][1].startswith("ankle")
-    return nz.axis_prior_sigma_hinge_calibrated if ankle else nz.axis_prior_sigma_calibrated
-
-
-def _knee_fits(j: init.JointInit | None) -> bool:
-    """Whether a knee moved like a hinge over the warm-up (:data:`KNEE_HINGE_MAX_RATIO`); a knee
-    without a finite ratio (not identified) counts as fitting."""
-    return j is None or not j.axis_ratio > KNEE_HINGE_MAX_RATIO
-
 
 def _foot_frames(R: dict[str, np.ndarray], M: dict[str, np.ndarray], dt_s: float) -> dict[str, np.ndarray]:
     """Both feet's anatomical frames from warm-up orientations R (sample spacing ``dt_s``, s) and the
@@ -554,7 +263,7 @@ class StreamingEstimator:
         self._known_state = statics_state
         self._foot_M = foot_M
         self._warm: list[GridStep] = []
-        self._warmup_job: _WarmupJob | None = None
+        self._warmup_job: WarmupJob | None = None
         self._backlog: collections.deque[GridStep] = collections.deque()  # steps not yet streamed
         self._warm_left = 0  # warm-up steps among them (they carry the warm-up's heading offsets)
         self._warm_moving: collections.deque[bool] = collections.deque()
@@ -721,17 +430,17 @@ class StreamingEstimator:
         """The warm-up buffer is complete: identify (and refine on a background thread), then start."""
         warm = self._warm
         self._warm = []
-        data = _warmup_data(warm)
+        data = warmup_data(warm)
         if data.absent:
             log.warning("no data from %s during the warm-up: the joints they belong to are NaN%s",
                         ", ".join(sorted(data.absent)), "" if self.known is not None else
                         " and stay so in this run (not calibrated: restart once the IMUs are worn)")
         if self.opts.warmup_refine and not data.absent:
             start = data.t[-1] + self.opts.warmup_refine_wait * (data.t[-1] - data.t[0])
-            job = _in_background(self._identify_warmup, data, name="warm-up")
-            self._warmup_job = _WarmupJob(warm, data, job, start)
+            job = _in_background(identify_warmup, data, self.opts, self.known, name="warm-up")
+            self._warmup_job = WarmupJob(warm, data, job, start)
             return []
-        return self._start(warm, data, self._identify_warmup(data))
+        return self._start(warm, data, identify_warmup(data, self.opts, self.known))
 
     def _start_from_job(self) -> list[JointAngles]:
         """Start from the background warm-up identification (waits for it if it is not done)."""
@@ -741,80 +450,7 @@ class StreamingEstimator:
 
     def _steps_per_keyframe(self, rate_hz: float) -> int:
         """Grid steps per keyframe at the grid rate ``rate_hz`` (200 Hz, 5 keyframes/s: 40)."""
-        return max(1, int(round(rate_hz / self.opts.keyframe_rate_hz)))
-
-    def _carried_axes(self) -> dict[str, np.ndarray] | None:
-        """Axes of the known statics that the warm-up keeps: as in the offline solve, hip axes come
-        from the data (the axis a multi-DOF calibration task finds is not the gait flexion axis);
-        knee and ankle axes carry over from the calibration. None without known statics."""
-        if self.known is None:
-            return None
-        return {n: a for n, a in self.known.axes.items() if not n.startswith("hip")}
-
-    def _identify_warmup(self, data: _WarmupData) -> _WarmupFit:
-        """Heading alignment and (self-calibration) identification of the warm-up buffer, then the
-        batch LM refinement (``warmup_refine``) when every IMU streamed and the knees fit the model.
-        Reads only options and known statics (it runs on a background thread)."""
-        import time
-
-        c0 = time.thread_time()
-        known = self.known
-        axes_known = self._carried_axes()
-        bi = init.initialise(data.t, data.acc, data.gyr_c, data.Rf, data.rate, None if known is None
-                             else known.vectors, axes_known, absent=data.absent)
-        unfit = [k for k in ("knee_r", "knee_l") if not _knee_fits(bi.joints.get(k))]
-
-        def algebraic_only() -> _WarmupFit:
-            if known is None:
-                return _WarmupFit(bi, bi, {}, {}, time.thread_time() - c0)
-            alg, first = self._aligned_on_tail(data, bi)
-            return _WarmupFit(alg, alg, {}, {}, time.thread_time() - c0, first)
-
-        if not self.opts.warmup_refine or data.absent or unfit:
-            return algebraic_only()
-        opts = SolveOptions(model=replace(self.opts.model,
-                                          samples_per_keyframe=self._steps_per_keyframe(data.rate)))
-        # the axes get the smoother's own priors (held_axis_sigma: the knee axes looser than the
-        # offline solve's): the stream starts where that prior lets the gait take them, instead of
-        # drifting there over its first minute with frames and hip adduction offsets in tow
-        # (s02-treadmill calibrated: thigh frames 6-9 deg over 55 s; refined hip adduction
-        # 2.29 -> 1.99, s01-home 1.14 -> 0.98, s01-treadmill 1.60 -> 1.63; see docs/accuracy.md)
-        priors = None
-        if known is not None:
-            priors = priors_from_statics(known, opts.model)
-            priors.axis_sigma.update({n: held_axis_sigma(n, opts.model.noise) for n in priors.axis_sigma})
-        window = WindowData(data.t, data.acc, data.gyr, data.bias)
-        try:
-            res = solve_window(window, data.Rf, priors, opts, known, initial=bi)
-        except RuntimeError as exc:  # GTSAM's numerical failures; the algebraic identification stands
-            log.warning("warm-up refinement failed (%s): streaming from the algebraic identification", exc)
-            return algebraic_only()
-        if not res.converged:
-            log.warning("warm-up refinement did not converge: streaming from the algebraic identification")
-            return algebraic_only()
-        log.info("warm-up refined by batch LM over %.1f s: %d iterations, %.1f s CPU",
-                 data.t[-1] - data.t[0], res.iterations, res.cpu_s)
-        axes = {n: res.statics.axes[n] for n in bi.axes if n in res.statics.axes}
-        refined = init.BodyInit(dict(res.R), dict(res.statics.vectors), axes, bi.joints)
-        return _WarmupFit(bi, refined, dict(res.statics.gyr_bias), dict(res.statics.acc_bias),
-                          time.thread_time() - c0)
-
-    def _aligned_on_tail(self, data: _WarmupData, bi: init.BodyInit) -> tuple[init.BodyInit, int]:
-        """Known statics and no batch refinement: the algebraic heading alignment of the buffer's last
-        ``init_unrefined_s`` only, and the index of the first buffered step it covers.
-
-        The alignment fits a linear drift of each relative heading, which the fused headings follow
-        less well the longer the buffer: calibrated, unrefined, refined-stream hip adduction from a
-        15 s buffer 2.17 (s01-treadmill) and 3.69 (s02-treadmill), from 5 s 1.68 and 2.94 deg (with
-        the 15 s buffer's older steps kept at held heading offsets 2.04 and 3.50: the hip-rotation
-        anchor takes its level from them). The knee model-fit figures stay those of the whole buffer."""
-        n0 = int(np.searchsorted(data.t, data.t[-1] - self.opts.init_unrefined_s))
-        if n0 == 0:
-            return bi, 0
-        tail = _warmup_slice(data, n0)
-        a = init.initialise(tail.t, tail.acc, tail.gyr_c, tail.Rf, tail.rate, self.known.vectors,
-                            self._carried_axes(), absent=tail.absent)
-        return init.BodyInit(a.R, a.vectors, a.axes, bi.joints), n0
+        return steps_per_keyframe(rate_hz, self.opts.keyframe_rate_hz)
 
     def _catch_up(self, n: int) -> list[JointAngles]:
         """Stream up to ``n`` buffered steps (the warm-up's first, with their heading offsets).
@@ -835,7 +471,7 @@ class StreamingEstimator:
                     self._warm_D = {}
         return out
 
-    def _start(self, warm: list[GridStep], data: _WarmupData, fit: _WarmupFit) -> list[JointAngles]:
+    def _start(self, warm: list[GridStep], data: WarmupData, fit: WarmupFit) -> list[JointAngles]:
         """Statics, frames and heading corrections from the warm-up identification; the warm-up steps
         are then streamed (caught up)."""
         import time
@@ -844,7 +480,7 @@ class StreamingEstimator:
         if fit.first:
             log.warning("warm-up not refined: streaming from its last %.1f s (no angles before %.2f s)",
                         warm[-1].t_s - warm[fit.first].t_s, warm[fit.first].t_s)
-            warm, data = warm[fit.first:], _warmup_slice(data, fit.first)
+            warm, data = warm[fit.first:], warmup_slice(data, fit.first)
 
         t0 = time.perf_counter()
         t, acc, gyr_c, Rf, bias, absent, rate = (data.t, data.acc, data.gyr_c, data.Rf, data.bias,
@@ -855,7 +491,7 @@ class StreamingEstimator:
         self._live_every = max(1, int(round(rate / self.opts.live_rate_hz)))
         self.warmup_data_s = float(t[-1] - t[0])
         known = self.known
-        axes_known = self._carried_axes()
+        axes_known = carried_axes(self.known)
         self._set_unpublished(absent)
         self._check_model_fit(bi)
         self._hip_axis_defined = init.hip_axis_defined(bi)
@@ -990,7 +626,7 @@ class StreamingEstimator:
             if j is None or not math.isfinite(j.axis_ratio):
                 continue
             self.model_fit["knee_hinge_ratio"][f"knee_{side}"] = round(float(j.axis_ratio), 3)
-            if _knee_fits(j):
+            if knee_fits(j):
                 continue
             log.warning("knee_%s did not move like a hinge during the warm-up (relative rate ratio %.2f, "
                         "a hinge gives below %.2f): check that thigh_%s and shank_%s are the IMUs on that "
@@ -1808,90 +1444,6 @@ def _in_background(fn, *args, name: str = "mounting-check") -> concurrent.future
     threading.Thread(target=work, name=name, daemon=True).start()
     return fut
 
-
-@dataclass(frozen=True)
-class _WarmupData:
-    """The warm-up buffer as arrays (SEGMENTS keys): times (s), specific force (m/s²), raw and
-    bias-corrected rates (rad/s), fused orientations (IMU→nav), median fusion gyro bias (rad/s),
-    the IMUs absent from it and the grid rate (Hz). Gaps of present IMUs are bridged."""
-
-    t: np.ndarray
-    acc: dict[str, np.ndarray]
-    gyr: dict[str, np.ndarray]
-    gyr_c: dict[str, np.ndarray]
-    Rf: dict[str, np.ndarray]
-    bias: dict[str, np.ndarray]
-    absent: frozenset[str]
-    rate: float
-
-
-def _warmup_data(warm: list[GridStep]) -> _WarmupData:
-    t = np.array([s.t_s for s in warm])
-    have = {seg: np.array([seg not in s.missing for s in warm]) for seg in SEGMENTS}
-    absent = frozenset(seg for seg in SEGMENTS if have[seg].mean() < 1.0 - _WARMUP_MISSING_MAX)
-    acc = {seg: _bridge(t, np.stack([s.acc[i] for s in warm]), have[seg]) for i, seg in enumerate(SEGMENTS)}
-    gyr = {seg: _bridge(t, np.stack([s.gyr[i] for s in warm]), have[seg]) for i, seg in enumerate(SEGMENTS)}
-    Rf = {seg: np.stack([s.R_fused[i] for s in warm]) for i, seg in enumerate(SEGMENTS)}
-    b_all = np.stack([s.gyr_bias for s in warm])  # (N, 7, 3)
-    bias = {seg: np.zeros(3) if seg in absent else np.median(b_all[have[seg], i], axis=0)
-            for i, seg in enumerate(SEGMENTS)}
-    gyr_c = {seg: gyr[seg] - bias[seg] for seg in SEGMENTS}
-    return _WarmupData(t, acc, gyr, gyr_c, Rf, bias, absent, 1.0 / float(np.median(np.diff(t))))
-
-
-def _warmup_slice(data: _WarmupData, n0: int) -> _WarmupData:
-    """The warm-up arrays from step ``n0`` on."""
-    def cut(d: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return {k: v[n0:] for k, v in d.items()}
-
-    return replace(data, t=data.t[n0:], acc=cut(data.acc), gyr=cut(data.gyr), gyr_c=cut(data.gyr_c),
-                   Rf=cut(data.Rf))
-
-
-@dataclass(frozen=True)
-class _WarmupFit:
-    """Result of the warm-up identification.
-
-    Attributes:
-        algebraic: the algebraic identification (:func:`~kinestream.estimator.init.initialise`) of the
-            warm-up steps from ``first`` on.
-        refined: the batch LM refinement of it; ``algebraic`` itself when no refinement ran.
-        gyr_bias / acc_bias: the refinement's static IMU biases (SEGMENTS keys; rad/s, m/s²), empty
-            without one.
-        cpu_s: CPU time of both, s.
-    """
-
-    algebraic: init.BodyInit
-    refined: init.BodyInit
-    gyr_bias: dict[str, np.ndarray]
-    acc_bias: dict[str, np.ndarray]
-    cpu_s: float
-    first: int = 0  #: index of the first warm-up step the fit covers (earlier steps give no angles)
-
-    @property
-    def by_batch(self) -> bool:
-        """Whether the batch LM refined the identification."""
-        return self.refined is not self.algebraic
-
-
-@dataclass
-class _WarmupJob:
-    """A warm-up identification running on a background thread; streaming starts at ``start_t_s``."""
-
-    warm: list[GridStep]
-    data: _WarmupData
-    future: concurrent.futures.Future
-    start_t_s: float
-
-
-def _bridge(t: np.ndarray, x: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(N, 3) samples with the rows where ``valid`` is False interpolated from the valid ones."""
-    if valid.all() or not valid.any():
-        return x
-    out = x.copy()
-    for c in range(x.shape[1]):
-        out[~valid, c] = np.interp(t[~valid], t[valid], x[valid, c])
-    return out
 
 
 def statics_from_doc(doc: dict) -> tuple[Statics, dict[str, np.ndarray] | None, CalibrationState]:

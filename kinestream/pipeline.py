@@ -4,7 +4,7 @@ A source is any iterator of :class:`~kinestream.records.ImuSample` (a live
 :class:`~kinestream.live_source.LiveSource`, a recording from
 :func:`~kinestream.sources.open_recording`, optionally wrapped in :func:`~kinestream.pacing.paced`
 for real-time replay). Data flow one way through typed records: ``ImuSample`` →
-:class:`~kinestream.grid.RawStep` → :class:`~kinestream.estimator.streaming.GridStep` →
+:class:`~kinestream.grid.RawStep` → :class:`~kinestream.records.GridStep` →
 :class:`~kinestream.records.JointAngles` → every :class:`~kinestream.listeners.Listener`.
 
 Per stage (``drivers`` = reading/decoding/aligning and the grid, ``fusion`` = orientation filters,
@@ -26,11 +26,11 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from kinestream.estimator.streaming import GridStep, StreamingEstimator
+from kinestream.estimator.streaming import StreamingEstimator
 from kinestream.grid import FusionStage, GridAssembler
 from kinestream.health import LatencyWindow, ProcessMeter, RateMeter, StageHealth, health_snapshot
 from kinestream.listeners import Listener
-from kinestream.records import CalibrationState, ImuSample
+from kinestream.records import CalibrationState, GridStep, ImuSample
 from kinestream.systemd import Watchdog, sd_notify
 
 log = logging.getLogger(__name__)

@@ -7,6 +7,7 @@ Units are SI (m, s, rad, m/s², rad/s) except where a field name says ``_deg``. 
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,6 +72,30 @@ class OrientationEstimate:
     gyr_bias_rad_s: np.ndarray
     cov: np.ndarray
     at_rest: bool
+
+
+@dataclass
+class GridStep:
+    """One step of the common grid (all seven IMUs at one pelvis sample time).
+
+    Attributes:
+        t_s: output time, s.
+        acc: (7, 3) specific force, IMU frames, m/s² (SEGMENTS order).
+        gyr: (7, 3) raw angular rate, IMU frames, rad/s.
+        R_fused: (7, 3, 3) streaming fusion orientation IMU→nav (heading arbitrary per IMU).
+        gyr_bias: (7, 3) fusion gyro bias, rad/s.
+        arrival_s: monotonic time the step became available (for latency figures), s.
+        missing: segments without a measurement at this step (silent, or absent from the start):
+            their rows are placeholders, never used; the joints they belong to are NaN.
+    """
+
+    t_s: float
+    acc: np.ndarray
+    gyr: np.ndarray
+    R_fused: np.ndarray
+    gyr_bias: np.ndarray
+    arrival_s: float = math.nan
+    missing: tuple[str, ...] = ()
 
 
 class CalibrationState(enum.StrEnum):

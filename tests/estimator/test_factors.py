@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from kinestream.estimator import factors_angvel, factors_hinge, factors_joint, factors_segment
 from kinestream.estimator.factors_joint import skew
-from kinestream.estimator.streaming import hip_rotation_factor
+from kinestream.estimator.hip_rotation import hip_rotation_factor
 
 
 def unit_noise(dim: int):

@@ -11,15 +11,9 @@ from scipy.spatial.transform import Rotation
 
 from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
 from kinestream.estimator import frames
-from kinestream.estimator.streaming import (
-    _FRAME_ROWS,
-    HipRotationAnchor,
-    StreamingEstimator,
-    angles_deg,
-    held_axis_sigma,
-    hip_rotation_factor,
-    hip_rotation_rad,
-)
+from kinestream.estimator.hip_rotation import HipRotationAnchor, hip_rotation_factor, hip_rotation_rad
+from kinestream.estimator.streaming import _FRAME_ROWS, StreamingEstimator, angles_deg
+from kinestream.estimator.warmup import held_axis_sigma
 from kinestream.grid import FusionStage, GridAssembler
 from kinestream.records import ImuSample, SampleFlag
 from kinestream.state_store import StateStore
