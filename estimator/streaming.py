@@ -68,6 +68,7 @@ import copy
 import logging
 import math
 import threading
+import time
 from dataclasses import dataclass
 
 import gtsam
@@ -474,8 +475,6 @@ class StreamingEstimator:
     def _start(self, warm: list[GridStep], data: WarmupData, fit: WarmupFit) -> list[JointAngles]:
         """Statics, frames and heading corrections from the warm-up identification; the warm-up steps
         are then streamed (caught up)."""
-        import time
-
         algebraic, bi, identify_cpu_s = fit.algebraic, fit.refined, fit.cpu_s
         if fit.first:
             log.warning("warm-up not refined: streaming from its last %.1f s (no angles before %.2f s)",
