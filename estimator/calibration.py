@@ -40,6 +40,11 @@ FORMAT = "kinestream-calibration/1"
 #: A joint counts as multi-DOF excited when the second singular value of its relative angular
 #: velocity is at least this fraction of the first (1-DOF hinge motion gives ~0).
 EXCITATION_RATIO = 0.35
+#: A joint counts as moved when the RMS of its relative angular velocity's dominant component is above
+#: this, rad/s (6 deg/s). Gyro noise and soft-tissue motion alone, the off-axis components of a
+#: knee swung as a hinge, read 0.007 (s01-calibration) to 0.02 (a simulated task); slow ankle circles
+#: in a simulated calibration task read 0.15, those of s01-calibration 0.23.
+MOVED_RMS_RATE_RAD_S = 0.1
 #: Hip and ankle hinge sigma during a calibration task, rad/s (multi-DOF motion is intended there).
 CALIBRATION_HINGE_SIGMA = 2.0
 
@@ -158,7 +163,7 @@ def joint_excitation(R: dict[str, np.ndarray], gyr_c: dict[str, np.ndarray]) -> 
             s = np.linalg.svd(m / np.sqrt(len(m)), compute_uv=False)
             ratio = float(s[1] / s[0]) if s[0] > 0 else 0.0
             out[f"{joint}_{side}"] = {"rms_rate_rad_s": [float(x) for x in s], "ratio": ratio,
-                                      "moved": bool(s[0] > 0.2),
+                                      "moved": bool(s[0] > MOVED_RMS_RATE_RAD_S),
                                       "well_excited": bool(ratio >= EXCITATION_RATIO)}
     return out
 
