@@ -3,7 +3,7 @@
 At home the sensors are taken off at night and strapped on again in the morning, never in exactly
 the same place, and a strap may slide round a limb during the day. Both change the IMU→joint
 vectors and hinge axes (IMU frames) that the smoother holds as static variables. This module holds
-the pure logic; :class:`~kinestream.estimator.streaming.StreamingEstimator` calls it.
+the pure logic; :class:`~kinestream.estimator.mounting_watch.MountingWatch` calls it.
 
 * :class:`DonningDetector`: whole-body stillness (every IMU turning slower than ``rest_rate_rad_s``
   and its specific force steady) for at least ``doff_min_s`` seconds means the sensors are off the

@@ -63,11 +63,8 @@ identified (paper §2). Everything is False before the first calibration.
 from __future__ import annotations
 
 import collections
-import concurrent.futures
-import copy
 import logging
 import math
-import threading
 import time
 from dataclasses import dataclass
 
@@ -79,6 +76,7 @@ from kinestream.conventions import GRAVITY, JOINTS, SEGMENTS, joint_angles_rad, 
 from kinestream.estimator import frames, init, so3
 from kinestream.estimator import keys as K
 from kinestream.estimator import recalibration as recal
+from kinestream.estimator.background import in_background
 from kinestream.estimator.bodymodel import (
     StaticPriors,
     WindowData,
@@ -91,6 +89,7 @@ from kinestream.estimator.bodymodel import (
 )
 from kinestream.estimator.hip_rotation import HipRotationAnchor, hip_rotation_factor, hip_rotation_rad
 from kinestream.estimator.keyframes import preintegrate
+from kinestream.estimator.mounting_watch import COLUMNS_OF, MountingWatch, Recalibration, describe
 from kinestream.estimator.noise import diag, iso, preintegration_params
 from kinestream.estimator.solve import (
     PELVIS_LINE_TOL_DEG,
@@ -141,10 +140,6 @@ _FRAME_ROWS = SEGMENTS + tuple(frames.ANKLE_SHANK[s] for s in ("r", "l"))
 _ANKLE_ROW = {s: _FRAME_ROWS.index(frames.ANKLE_SHANK[s]) for s in ("r", "l")}
 #: Per joint, the row of M that holds its proximal frame (the ankles: their shank frames).
 _PROX_ROW = np.array([_ANKLE_ROW[j.side] if j.name == "ankle" else _SEG_INDEX[j.proximal] for j in JOINTS])
-#: Per segment, the angle columns of the joints it belongs to.
-_COLUMNS_OF = {seg: np.array([c for j, joint in enumerate(JOINTS) if seg in (joint.proximal, joint.distal)
-                              for c in range(joint_slice(joint).start, joint_slice(joint).stop)])
-               for seg in SEGMENTS}
 #: Per segment, its parent in the chain and the axes of the joint between them (parent's, own).
 _PARENT = {f"{seg}_{s}": (par, (f"{j}@{par}" if par == "pelvis" else f"{j}_{s}@{par}"), f"{j}_{s}@{seg}_{s}")
            for s in ("r", "l")
@@ -274,7 +269,6 @@ class StreamingEstimator:
         self._moving_n = 0
         self._steps: collections.deque[GridStep] = collections.deque()  # not yet refined
         self._step_count = 0
-        self._watch_every = 1
         self._kfs: collections.deque[_Keyframe] = collections.deque()  # in the smoother window
         self._last_refined_kf: _Keyframe | None = None
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
@@ -313,26 +307,13 @@ class StreamingEstimator:
         self.model_fit: dict = {"knee_hinge_ratio": {}, "unfit": []}
         self._last_present: frozenset[str] = frozenset(SEGMENTS)
         # donning / slip (see the module docstring of estimator/recalibration.py)
-        self._donning = recal.DonningDetector(self.opts.recal)
-        self._monitor = recal.SlipMonitor(self.opts.recal)
-        self._rbuf: recal.StepBuffer | None = None
-        self._ref_ident: recal.Identified | None = None
-        self._pending: str | None = None  # None, "donning" or "slip"
-        self._suspects: frozenset[str] = frozenset()
-        self._attempts = 0
+        self._watch = MountingWatch(self.opts.recal)
         self._anchor_loose: frozenset[str] = frozenset()  # re-calibrated IMUs at the next anchor
-        self._buffer_from = -math.inf  # grid time from which steps enter the re-identification buffer
-        self._last_check_t = -math.inf
-        self._check: tuple[float, concurrent.futures.Future] | None = None  # (data time taken, result)
-        self._settle: dict[str, float] = {}  # segment -> time its joints are observable again
-        self._recal_cols = np.zeros(18, dtype=bool)  # flagged not observable by the above
         self._recalibrated = False
         self._pelvis_recalibrated = False
         self._hip_axis_defined = True  # whether the warm-up's hips had a dominant rotation axis
         self._calibrated_names: set[str] = set()  # statics still calibrated while others are re-identified
         self.recalibrations = 0
-        self.mounting_checks = 0
-        self.check_cpu_s = 0.0
         self.last_recalibration: dict | None = None
 
     # ----------------------------------------------------------------------------- public
@@ -438,7 +419,7 @@ class StreamingEstimator:
                         " and stay so in this run (not calibrated: restart once the IMUs are worn)")
         if self.opts.warmup_refine and not data.absent:
             start = data.t[-1] + self.opts.warmup_refine_wait * (data.t[-1] - data.t[0])
-            job = _in_background(identify_warmup, data, self.opts, self.known, name="warm-up")
+            job = in_background(identify_warmup, data, self.opts, self.known, name="warm-up")
             self._warmup_job = WarmupJob(warm, data, job, start)
             return []
         return self._start(warm, data, identify_warmup(data, self.opts, self.known))
@@ -553,10 +534,7 @@ class StreamingEstimator:
                         for j, s in enumerate(warm) if j % self._spk == 0}
         self._D_init = D0
         ro = self.opts.recal
-        # the mounting watch (donning detector and re-identification buffer) runs at the buffer's rate
-        self._watch_every = max(1, int(round(rate / ro.buffer_rate_hz)))
-        self._rbuf = recal.StepBuffer(ro.buffer_s, ro.buffer_rate_hz, rate / self._watch_every,
-                                      ro.motion_rate_rad_s)
+        reference = None
         moving_frac = float(np.mean([bool(m) for m in self._warm_moving])) if self._warm_moving else 0.0
         if known is None and moving_frac >= ro.min_moving_fraction:
             # the self-calibration's algebraic identification is the reference of later mounting
@@ -564,13 +542,13 @@ class StreamingEstimator:
             # own method's bias)
             foot_alg = _foot_frames(algebraic.R, frames.static_frames(algebraic.vectors, algebraic.axes,
                                                                       pelvis_up), 1.0 / rate)
-            self._ref_ident = recal.Identified(
+            reference = recal.Identified(
                 {n: np.asarray(v, float) for n, v in algebraic.vectors.items()},
                 {n: np.asarray(v, float) for n, v in algebraic.axes.items()}, np.asarray(pelvis_up, float),
                 foot_alg, np.stack([algebraic.R[seg][-1] for seg in SEGMENTS]),
                 np.stack([Rf[seg][-1] for seg in SEGMENTS]), absent, 0.0, None,
                 {k: (float(j.rms_m_s2), float(j.axis_ratio)) for k, j in algebraic.joints.items()})
-        self._last_check_t = warm[-1].t_s
+        self._watch.start(rate, warm[-1].t_s, absent, reference)
         # the warm-up steps first, then those that arrived during a background refinement
         self._backlog.extendleft(reversed(warm))
         self._warm_left = len(warm)
@@ -675,185 +653,27 @@ class StreamingEstimator:
         """A JointAngles record with the columns of missing / uncalibrated IMUs set to NaN."""
         nan = self._nan_cols.copy()
         for seg in missing:
-            nan[_COLUMNS_OF[seg]] = True
+            nan[COLUMNS_OF[seg]] = True
         if nan.any():
             angles = np.where(nan, np.nan, angles)
             std = np.where(nan, np.nan, std)
-        obs = self._observable & ~self._doubtful_cols & ~nan & ~self._recal_cols
+        obs = self._observable & ~self._doubtful_cols & ~nan & ~self._watch.cols
         return JointAngles(t_s, angles, std, obs, stage, self.state)
 
     # ----------------------------------------------------------------------------- donning / slip
     def recalibration_health(self) -> dict:
         """Health block of the mounting watch: counters, pending check, newest re-calibration."""
-        return {"recalibrations": self.recalibrations, "donnings": self._donning.donnings,
-                "doffings": self._donning.doffings, "sensors_off": self._donning.off,
-                "mounting_checks": self.mounting_checks, "check_cpu_s": round(self.check_cpu_s, 3),
-                "pending": self._pending, "suspects": sorted(self._suspects),
-                "last": self.last_recalibration, "monitor_trips": self._monitor.trips,
-                "last_trip": None if self._monitor.last_trip is None else self._monitor.last_trip.summary()}
+        return {"recalibrations": self.recalibrations, "last": self.last_recalibration,
+                **self._watch.health()}
 
-    def _watch_mounting(self, step: GridStep) -> list[JointAngles]:
-        """Every ``_watch_every``-th grid step (the re-identification buffer's rate,
-        ``buffer_rate_hz``): donning detector, re-identification buffer, and the mounting checks."""
+    def _recalibrate(self, step: GridStep, rc: Recalibration) -> list[JointAngles]:
+        """Replace the statics of the IMUs in ``rc.changed`` by the re-identified ones and restart."""
         ro = self.opts.recal
-        w = step.gyr - step.gyr_bias
-        present = np.array([seg not in step.missing for seg in SEGMENTS])
-        w = np.where(np.isfinite(w), w, 0.0)
-        rates = np.linalg.norm(w, axis=1)
-        ev = self._donning.push(step.t_s, rates, step.acc, present)
-        if ev == "doffed":
-            log.warning("all IMUs at rest for %.0f s (at %.1f s): sensors off the body?", ro.doff_min_s,
-                        step.t_s)
-            self._set_recal_flags(step.t_s)
-        if ev is not None:
-            self._check = None  # a check of the buffer before the sensors came off means nothing now
-            self._monitor.reset()
-        if ev == "donned":
-            log.warning("movement again at %.1f s after the sensors were at rest: new donning; the "
-                        "mountings are checked on the next %.0f s of movement", step.t_s, ro.buffer_s)
-            self._pending, self._suspects, self._attempts = "donning", frozenset(SEGMENTS), 0
-            self._rbuf.clear()
-            self._buffer_from = step.t_s + ro.don_skip_s
-            self._set_recal_flags(step.t_s)
-        if ro.monitor and self._pending is None and not self._donning.off and self._ref_ident is not None:
-            trip = self._monitor.push(step.t_s, w, present)
-            if trip is not None:
-                self._on_trip(step, trip)
-        buf = self._rbuf
-        if step.t_s < self._buffer_from:
-            return []
-        buf.push(step.t_s, np.where(np.isfinite(step.acc), step.acc, 0.0), w, step.R_fused, ~present,
-                 step.gyr_bias)
-        if self._settle and min(self._settle.values()) <= step.t_s:
-            self._set_recal_flags(step.t_s)
-        if self._check is not None:
-            t_taken, result = self._check
-            if step.t_s - t_taken < ro.check_delay_s:
-                return []
-            self._check = None
-            return self._check_mounting(step, result)
-        if self._donning.off or not buf.full or buf.moving_fraction() < ro.min_moving_fraction:
-            return []
-        due = (self._pending is not None or self._ref_ident is None
-               or (ro.slip_check_s > 0 and step.t_s - self._last_check_t >= ro.slip_check_s))
-        if due:
-            self._last_check_t = step.t_s
-            self.mounting_checks += 1
-            snapshot = copy.deepcopy(buf)  # the buffer keeps filling while the thread works
-            self._check = (step.t_s, _in_background(recal.identify, snapshot, self._absent_at_start))
-        return []
-
-    def _on_trip(self, step: GridStep, trip: recal.MonitorTrip) -> None:
-        """The hinge-residual monitor tripped: the suspected IMUs' joints are flagged at once and a
-        slip check starts on a buffer from now (a check of a buffer from before is dropped: it would
-        mix the two mountings)."""
-        ro = self.opts.recal
-        log.warning("%s: rates no longer fit the hinge axes at %.1f s (residual ratio %s, baseline %s); "
-                    "joints flagged not observable, mounting check on the next %.0f s of movement",
-                    ", ".join(s for s in SEGMENTS if s in trip.segments), step.t_s,
-                    {j: round(v, 2) for j, v in trip.short.items()},
-                    {j: round(v, 2) for j, v in trip.baseline.items()}, ro.buffer_s)
-        self._pending, self._suspects, self._attempts = "slip", trip.segments, 0
-        self._check = None
-        self._rbuf.clear()
-        self._set_recal_flags(step.t_s)
-
-    def _set_recal_flags(self, t_s: float) -> None:
-        """Columns flagged not observable: all while the sensors are off or a donning is being checked,
-        the joints of suspected IMUs while a slip is confirmed, of re-calibrated IMUs while they settle."""
-        self._settle = {seg: t for seg, t in self._settle.items() if t > t_s}
-        cols = np.zeros(18, dtype=bool)
-        segs = set(self._settle)
-        if self._donning.off:
-            segs = set(SEGMENTS)
-        if self._pending is not None:
-            segs |= set(self._suspects)
-        for seg in segs:
-            cols[_COLUMNS_OF[seg]] = True
-        self._recal_cols = cols
-
-    def _check_mounting(self, step: GridStep, result: concurrent.futures.Future) -> list[JointAngles]:
-        """Compare a buffer's re-identification (``result``, from the background thread) with the
-        reference identification (module docstring of estimator/recalibration.py); a suspected slip
-        is confirmed on a fresh buffer first."""
-        ro = self.opts.recal
-        try:
-            idf = result.result()
-        except (ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
-            log.warning("mounting check at %.1f s failed (%s); retried on the next buffer", step.t_s, exc)
-            self._rbuf.clear()
-            return []
-        self.check_cpu_s += idf.cpu_s
-        if self._ref_ident is None:
-            self._ref_ident = idf
-            log.info("mounting reference identified at %.1f s (%.2f s CPU)", step.t_s, idf.cpu_s)
-            return []
-        ref = self._ref_ident
-        segs = [s for s in SEGMENTS if s not in ref.absent]
-        cmp = recal.compare_mountings(ref.vectors, ref.axes, ref.pelvis_up, idf, ro, segs, ref.quality)
-        log.debug("mounting check at %.1f s (%s, %.2f s CPU): angles %s, inconclusive %s", step.t_s,
-                  self._pending or "periodic", idf.cpu_s, {s: round(a, 1) for s, a in cmp.angle_deg.items()},
-                  sorted(cmp.inconclusive))
-        pending = self._pending
-        if pending is None:
-            suspects = cmp.beyond(ro, ro.recheck_fraction)
-            if suspects:
-                log.warning("%s: mounting may have changed (%s); confirming on the next %.0f s of movement",
-                            ", ".join(sorted(suspects)), self._describe(cmp, suspects), ro.buffer_s)
-                self._pending, self._suspects, self._attempts = "slip", suspects, 0
-                self._rbuf.clear()
-                self._set_recal_flags(step.t_s)
-            elif (not cmp.inconclusive and not cmp.beyond(ro, ro.reference_fraction)
-                  and recal.quality_score(idf.quality) < recal.quality_score(ref.quality)):
-                self._ref_ident = idf  # a cleaner identification of the same mountings
-            return []
-        self._attempts += 1
-        if pending == "slip":
-            changed = cmp.changed
-            unsure = self._suspects & cmp.inconclusive
-        else:  # a donning: every IMU may have moved
-            changed = cmp.changed
-            unsure = cmp.inconclusive
-        if unsure and self._attempts < ro.max_attempts:
-            log.info("%s check at %.1f s inconclusive for %s (movement the model does not fit); retrying",
-                     pending, step.t_s, ", ".join(sorted(unsure)))
-            self._rbuf.clear()
-            return []
-        self._pending, self._suspects = None, frozenset()
-        # the residual level is learnt again: from the new statics, or as the normal level of
-        # mountings the check found unchanged (so one such level does not trip again and again)
-        self._monitor.reset()
-        if pending == "donning" and changed:
-            # a donning re-straps the whole body: an IMU the checks could not decide on is taken as moved
-            changed = changed | cmp.inconclusive
-        if not changed and unsure:
-            log.warning("%s check at %.1f s still inconclusive for %s after %d buffers; statics kept",
-                        pending, step.t_s, ", ".join(sorted(unsure)), self._attempts)
-            self._set_recal_flags(step.t_s)
-            return []
-        if not changed:
-            log.info("%s check at %.1f s: mountings unchanged", pending, step.t_s)
-            if not cmp.inconclusive:
-                # its buffer lies wholly after the suspicion: the reference from now on, so that a
-                # turn below the thresholds (left uncorrected) is not suspected again at every check
-                self._ref_ident = idf
-            self._set_recal_flags(step.t_s)
-            return []
-        return self._recalibrate(step, idf, changed, pending, cmp)
-
-    @staticmethod
-    def _describe(cmp: recal.MountingComparison, segs) -> str:
-        return ", ".join(f"{s} {cmp.angle_deg[s]:.1f} deg/{100 * cmp.shift_m[s]:.1f} cm"
-                         for s in SEGMENTS if s in segs)
-
-    def _recalibrate(self, step: GridStep, idf: recal.Identified, changed: frozenset[str], reason: str,
-                     cmp: recal.MountingComparison) -> list[JointAngles]:
-        """Replace the statics of the IMUs in ``changed`` by the re-identified ones and restart."""
-        ro = self.opts.recal
+        idf, changed, reason, cmp = rc.idf, rc.changed, rc.reason, rc.cmp
         names_v = [n for seg in changed for n in recal.SEGMENT_VECTORS[seg]]
         names_a = [n for seg in changed for n in recal.SEGMENT_AXES[seg] if n in self._statics.axes]
         log.warning("%s: mounting changed (%s, %s); re-calibrated from the last %.0f s of movement at %.1f s",
-                    ", ".join(s for s in SEGMENTS if s in changed), reason, self._describe(cmp, changed),
+                    ", ".join(s for s in SEGMENTS if s in changed), reason, describe(cmp, changed),
                     ro.buffer_s, step.t_s)
         out = self._restart(step)  # the old window is emitted with the old statics
         st = self._statics
@@ -904,21 +724,18 @@ class StreamingEstimator:
             triggers = self.drift.triggers
             self.drift = HipRotationAnchor(self.opts.hip_drift_window_s, self.opts.hip_drift_threshold_deg_s)
             self.drift.triggers = triggers
-        self._ref_ident = idf
         self.recalibrations += 1
         self.last_recalibration = {
             "t_s": round(step.t_s, 3), "reason": reason, "segments": [s for s in SEGMENTS if s in changed],
             "angle_deg": {s: round(cmp.angle_deg[s], 2) for s in SEGMENTS if s in changed},
             "shift_m": {s: round(cmp.shift_m[s], 4) for s in SEGMENTS if s in changed}}
-        for seg in changed:
-            self._settle[seg] = step.t_s + ro.settle_s
-        self._set_recal_flags(step.t_s)
+        self._watch.recalibrated(step.t_s, rc)
         return out
 
     def _update_M(self) -> None:
         st = self._statics
         self._M = self._frames(st.vectors, st.axes, st.pelvis_up, self._R_last, self._foot_M)
-        self._monitor.set_axes(st.axes, self._absent_at_start | self._unfit_segs)
+        self._watch.set_axes(st.axes, self._absent_at_start | self._unfit_segs)
 
     def _frames(self, vectors: dict, axes: dict, pelvis_up: np.ndarray, R_last: np.ndarray | None,
                 foot_M: dict[str, np.ndarray]) -> np.ndarray:
@@ -965,8 +782,10 @@ class StreamingEstimator:
     def _stream(self, step: GridStep) -> list[JointAngles]:
         out: list[JointAngles] = []
         idx = self._step_count
-        if self.opts.recal.enabled and not self._warm_D and idx % self._watch_every == 0:
-            out += self._watch_mounting(step)
+        if self.opts.recal.enabled and not self._warm_D and idx % self._watch.every == 0:
+            due = self._watch.push(step)
+            if due is not None:
+                out += self._recalibrate(step, due)
         self._steps.append(step)
         self._step_count += 1
         if idx % self._spk == 0:
@@ -1428,21 +1247,6 @@ class StreamingEstimator:
         a = self._angles(D, np.stack([s.R_fused for s in steps]))
         return [self._publishable(float(t[i]), a[i], self._std_deg.copy(), steps[i].missing, "refined")
                 for i in range(len(steps))]
-
-
-def _in_background(fn, *args, name: str = "mounting-check") -> concurrent.futures.Future:
-    """``fn(*args)`` on a daemon thread named ``name`` (it never holds up the process's exit); its future."""
-    fut: concurrent.futures.Future = concurrent.futures.Future()
-
-    def work() -> None:
-        try:
-            fut.set_result(fn(*args))
-        except BaseException as exc:  # handed to the caller through the future
-            fut.set_exception(exc)
-
-    threading.Thread(target=work, name=name, daemon=True).start()
-    return fut
-
 
 
 def statics_from_doc(doc: dict) -> tuple[Statics, dict[str, np.ndarray] | None, CalibrationState]:

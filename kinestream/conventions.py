@@ -82,6 +82,12 @@ def joint_slice(joint: Joint) -> slice:
     return slice(i, i + 3)
 
 
+def segment_columns(segment: str) -> np.ndarray:
+    """Indices in :data:`ANGLE_COLUMNS` of the angles of the joints ``segment`` belongs to."""
+    return np.array([c for joint in JOINTS if segment in (joint.proximal, joint.distal)
+                     for c in range(joint_slice(joint).start, joint_slice(joint).stop)], dtype=int)
+
+
 def joint_angles_rad(R_prox: np.ndarray, R_dist: np.ndarray, joint: Joint) -> np.ndarray:
     """Clinical angles of one joint, radians, signs of conventions.md.
 

@@ -81,7 +81,7 @@ def _run(source, calibration: Path | None, opts: StreamingOptions, rss_every_s: 
     col = _Collect(Path(tempfile.mkdtemp(prefix="ks_bench")), rss_every_s)
     statics = _statics(calibration)
     est = StreamingEstimator(opts, statics, CalibrationState.CALIBRATED)
-    col.checked = lambda: est.check_cpu_s > 0.0
+    col.checked = lambda: est.recalibration_health()["check_cpu_s"] > 0.0
     pipe = Pipeline(source, est, col.listeners(), health_every_s=5.0)
     st = pipe.run()
     return st, col, est

@@ -17,6 +17,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
+from kinestream.estimator.mounting_watch import MountingWatch
 from kinestream.estimator.recalibration import (
     SEGMENT_AXES,
     SEGMENT_VECTORS,
@@ -32,6 +33,7 @@ from kinestream.estimator.recalibration import (
     segment_kind,
     suspects_of,
 )
+from kinestream.records import GridStep
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -132,6 +134,34 @@ def test_donning_detector_rest_needs_a_steady_specific_force():
     rates[3] = 5.0
     evs = [det.push(k / 50.0, rates, np.tile([0.0, 0.0, 9.81], (7, 1)), present) for k in range(50 * 25)]
     assert evs.count("doffed") == 1
+
+
+def test_mounting_watch_flags_every_joint_from_doffing_until_the_donning_check():
+    """The watch on its own: all angle columns flagged while the sensors are off and while the
+    donning is checked, with the health counters; nothing flagged before."""
+    o = RecalibrationOptions(doff_min_s=20.0, don_motion_s=1.0, buffer_s=10.0, buffer_rate_hz=50.0)
+    watch = MountingWatch(o)
+    assert watch.health()["doffings"] == 0 and not watch.cols.any()
+    watch.start(200.0, 0.0, frozenset(), None)
+    assert watch.every == 4
+    g = np.tile([0.0, 0.0, 9.81], (7, 1))
+    R = np.tile(np.eye(3), (7, 1, 1))
+
+    def feed(t0: float, dur: float, rate: float) -> None:
+        for k in range(int(dur * 50.0)):
+            t = t0 + k / 50.0
+            gyr = np.tile([rate * abs(math.sin(3.0 * t)) if rate > 0.1 else rate, 0.0, 0.0], (7, 1))
+            assert watch.push(GridStep(t, g, gyr, R, np.zeros((7, 3)))) is None
+
+    feed(0.0, 5.0, 2.0)  # movement, no reference yet: the buffer is not full, no check
+    assert not watch.cols.any() and watch.health()["mounting_checks"] == 0
+    feed(5.0, 30.0, 0.01)  # at rest: doffed after 20 s
+    h = watch.health()
+    assert h["sensors_off"] and h["doffings"] == 1 and watch.cols.all()
+    feed(35.0, 3.0, 2.0)  # moving again: a donning, every IMU suspected until it is checked
+    h = watch.health()
+    assert not h["sensors_off"] and h["donnings"] == 1 and h["pending"] == "donning"
+    assert h["suspects"] == sorted(SEGMENTS) and watch.cols.all()
 
 
 # ------------------------------------------------------------------------------------ buffer
