@@ -1,4 +1,5 @@
-"""Small parts of the streaming path: grid assembly, drift detector, hip-rotation factor, state store."""
+"""Small parts of the streaming path: grid assembly, warm-up arrays, drift detector, hip-rotation
+factor, state store."""
 
 from __future__ import annotations
 
@@ -13,9 +14,9 @@ from kinestream.conventions import ANGLE_COLUMNS, SEGMENTS
 from kinestream.estimator import frames
 from kinestream.estimator.hip_rotation import HipRotationAnchor, hip_rotation_factor, hip_rotation_rad
 from kinestream.estimator.streaming import _FRAME_ROWS, StreamingEstimator, angles_deg
-from kinestream.estimator.warmup import held_axis_sigma
+from kinestream.estimator.warmup import WARMUP_MISSING_MAX, held_axis_sigma, warmup_data, warmup_slice
 from kinestream.grid import FusionStage, GridAssembler
-from kinestream.records import ImuSample, SampleFlag
+from kinestream.records import GridStep, ImuSample, SampleFlag
 from kinestream.state_store import StateStore
 
 
@@ -107,6 +108,34 @@ def test_held_axes_ankles_as_the_offline_solve_knees_and_hip_looser():
         tight = name.startswith("ankle")
         assert held_axis_sigma(name, nz) == (nz.axis_prior_sigma_hinge_calibrated if tight
                                              else nz.axis_prior_sigma_calibrated), name
+
+
+def test_warmup_data_bridges_short_gaps_and_names_imus_missing_too_long():
+    """A warm-up IMU missing from a few steps is bridged by interpolation; one missing from more
+    than WARMUP_MISSING_MAX of the steps is absent. The fusion gyro bias is the median over the
+    steps where the IMU was present."""
+    n = 200
+    steps = []
+    for k in range(n):
+        t = 0.005 * k
+        acc = np.tile([0.0, 0.0, 9.81], (7, 1)) + t  # linear in time: interpolation is exact
+        gyr = np.tile([1.0, 0.0, 0.0], (7, 1)) * t
+        bias = np.full((7, 3), 0.01)
+        missing = []
+        if 50 <= k < 55:
+            missing.append("shank_r")  # 2.5 % of the steps
+            acc[3], gyr[3], bias[3] = 1e3, 1e3, 5.0  # placeholder rows: never to be used
+        if k >= n - int(n * (WARMUP_MISSING_MAX + 0.05)):
+            missing.append("foot_l")
+        steps.append(GridStep(t, acc, gyr, np.tile(np.eye(3), (7, 1, 1)), bias, missing=tuple(missing)))
+    d = warmup_data(steps)
+    assert d.absent == frozenset({"foot_l"})
+    assert d.rate == pytest.approx(200.0)
+    assert np.allclose(d.acc["shank_r"][50:55], d.t[50:55, None] + [0.0, 0.0, 9.81])
+    assert np.allclose(d.gyr["shank_r"][50:55, 0], d.t[50:55])
+    assert np.allclose(d.bias["shank_r"], 0.01) and np.allclose(d.gyr_c["pelvis"], d.gyr["pelvis"] - 0.01)
+    tail = warmup_slice(d, 120)
+    assert len(tail.t) == n - 120 and np.array_equal(tail.acc["pelvis"], d.acc["pelvis"][120:])
 
 
 def test_hip_anchor_holds_the_mean_since_calibration_and_reports_a_trend():
