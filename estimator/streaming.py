@@ -90,7 +90,7 @@ from kinestream.estimator.bodymodel import (
 from kinestream.estimator.hip_rotation import HipRotationAnchor, hip_rotation_factor, hip_rotation_rad
 from kinestream.estimator.keyframes import preintegrate
 from kinestream.estimator.mounting_watch import COLUMNS_OF, MountingWatch, Recalibration, describe
-from kinestream.estimator.noise import diag, iso, preintegration_params
+from kinestream.estimator.noise import iso, preintegration_params
 from kinestream.estimator.solve import (
     PELVIS_LINE_TOL_DEG,
     Statics,
@@ -1262,4 +1262,4 @@ def statics_from_doc(doc: dict) -> tuple[Statics, dict[str, np.ndarray] | None, 
     return st, foot, CalibrationState(doc.get("state", "calibrated"))
 
 
-__all__ = ["GridStep", "StreamingEstimator", "StreamingOptions", "angles_deg", "statics_from_doc", "diag"]
+__all__ = ["GridStep", "StreamingEstimator", "StreamingOptions", "angles_deg", "statics_from_doc"]
