@@ -78,7 +78,8 @@ def register(app: typer.Typer) -> None:
         output: Path = typer.Option(..., "-o", "--output", help="Angle CSV to write."),
         calibration: Path = typer.Option(None, "--calibration", "-c",
                                          help="Calibration file from `kinestream calibrate`."),
-        window: float = typer.Option(30.0, help="Window length, s."),
+        window: float = typer.Option(30.0, help="Window length, s (the paper's 30 s; 60 s holds hip "
+                                     "rotation better, see docs/accuracy.md)."),
         keyframe_samples: int = typer.Option(40, help="IMU samples preintegrated per keyframe."),
     ) -> None:
         """The paper's offline method: windowed LM with calibration priors and the hip I/E drift
