@@ -6,8 +6,10 @@ Sections (all print tables; nothing is asserted):
 
 * ``rtf`` — the recording at ``--speed max``: CPU time per stage (drivers, fusion, smoother, output)
   divided by data time, plus the wall-clock factor (which includes other processes on the core).
-* ``latency`` — the first ``--latency-s`` seconds at ``--speed 1.0``: sample arrival → live angles
-  handed to the outputs (p50/p95/max), and the same for refined angles against the window lag.
+* ``latency`` — the first ``--latency-s`` seconds at ``--speed 1.0``, paced as ``kinestream run
+  --speed 1.0`` (``StreamingOptions.realtime``): sample arrival → live angles handed to the outputs
+  (p50/p95/max), the same for refined angles against the window lag, and the data time from which
+  live angles flow.
 * ``home`` — a simulated home recording of ``--home-min`` minutes (subject seed fixed): RSS sampled
   every minute of data (start after warm-up, end, growth), and the slope of the refined hip
   rotation error against the simulator's truth (°/min, per side).
@@ -23,6 +25,7 @@ import logging
 import math
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -167,7 +170,9 @@ def main(argv: list[str]) -> int:
     if "latency" in args.sections:
         src = open_recording(kcap)
         limited = itertools.takewhile(lambda s, T=args.latency_s: not (s.t_s > T), src)
-        st, col, est = _run(paced(limited, 1.0), args.calibration, opts)
+        # paced like `kinestream run --speed 1.0`: the warm-up's backlog is caught up a few steps at
+        # a time, not in one long call that would hold the newest sample's live angles back
+        st, col, est = _run(paced(limited, 1.0), args.calibration, replace(opts, realtime=True))
         lat = st.latency_ms
         lag = opts.lag_s + 1.0 / opts.keyframe_rate_hz  # the oldest block leaves at the keyframe after lag_s
         print(f"\n== latency at --speed 1.0 ({st.data_s:.1f} s of data; "
@@ -178,6 +183,12 @@ def main(argv: list[str]) -> int:
               f"max {lat['refined_max']} ms"
               f"   (window lag {lag:.1f} s; goal <= lag + 0.5 s)")
         print("(latency windows hold the newest 2000 records, i.e. the end of the run, after the warm-up)")
+        t_live, _ = col.arrays("live")
+        t_refined, _ = col.arrays("refined")  # from the first sample on
+        first = (f"{t_live[0] - t_refined[0]:.1f} s" if len(t_live) and len(t_refined)
+                 else "never, in this run")
+        print(f"live angles from {first} of data on (warm-up, the wait for its refinement and the "
+              f"catch-up of the buffered steps, {opts.catchup_steps} per arriving step)")
     if "home" in args.sections:
         from kinestream.sim import simulate, write_recording
         from kinestream.sim.simulator import MAX_DURATION_S
