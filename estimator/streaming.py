@@ -430,10 +430,6 @@ class StreamingEstimator:
         self._warmup_job = None
         return self._start(job.warm, job.data, job.future.result())
 
-    def _steps_per_keyframe(self, rate_hz: float) -> int:
-        """Grid steps per keyframe at the grid rate ``rate_hz`` (200 Hz, 5 keyframes/s: 40)."""
-        return steps_per_keyframe(rate_hz, self.opts.keyframe_rate_hz)
-
     def _catch_up(self, n: int) -> list[JointAngles]:
         """Stream up to ``n`` buffered steps (the warm-up's first, with their heading offsets).
 
@@ -467,7 +463,7 @@ class StreamingEstimator:
                                                  data.absent, data.rate)
         self._absent_at_start = absent
         self.rate_hz = rate
-        self._spk = self._steps_per_keyframe(rate)
+        self._spk = steps_per_keyframe(rate, self.opts.keyframe_rate_hz)
         self._live_every = max(1, int(round(rate / self.opts.live_rate_hz)))
         self.warmup_data_s = float(t[-1] - t[0])
         known = self.known
